@@ -1,19 +1,24 @@
 """Teleop latency through the service: a zenoh pose publish to the first CAN frame out.
 
-    python bench/latency.py [--seconds 15]
+    python bench/latency.py [--seconds 15] [--devices virtual|external]
 
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
-python-can ``virtual`` channels) with the product's safety defaults; an operator zenoh session
-on 127.0.0.1 streams PoseStamped (CDR) for the left arm at 60 Hz with the deadman held. Per pose:
+python-can ``virtual`` channels; ``--devices external``: an ``adaptor sim`` process) with the
+product's safety defaults. The operator is its own process, as a headset PC is: a zenoh peer on
+127.0.0.1 streaming PoseStamped (CDR) for the left arm at 60 Hz with the deadman held. Per pose:
 
-* ``zenoh hop``: operator ``put`` -> the service's subscriber has pushed it into the arm's inbox
-  (decode + restamp included): the transport floor, the competitor figure (zenoh's own hop);
 * ``pose -> bus``: operator ``put`` -> the first joint-target frame (0x155) the driver hands to
-  the arm's CAN bus (python-can ``send``) in the tick that consumed the pose. It includes the wait for the next tick
-  (uniform in [0, period)), the tick's compute and the driver's frames.
+  the arm's CAN bus (python-can ``send``) in the tick that drained the pose from zenoh's queue.
+  It includes the wait for the next tick (uniform in [0, period)), the tick's compute up to
+  that frame (both arms' filter, IK, Ruckig, the safety monitor) and the frames before it;
+* ``zenoh hop``, the competitor figure: the same ``put`` -> a plain zenoh callback subscriber
+  in the service's process, i.e. what a callback-fed service would start from before its
+  tick. Both clocks are ``perf_counter`` (CLOCK_MONOTONIC, shared by every process).
 
 Writes bench/results/latency.json: pose_to_bus_ms_p50, pose_to_bus_ms_p99, control_period_ms,
-zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms).
+zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms), and the
+split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
+and drain_to_bus_ms_* (the tick's compute up to the frame).
 """
 
 from __future__ import annotations
@@ -67,6 +72,34 @@ def _start_sim(robot: str, virtual: VirtualDevicesConfig) -> subprocess.Popen:
     raise SystemExit("bench/latency.py: adaptor sim did not start:\n" + "".join(lines))
 
 
+def _operator(op_port: int, seconds: float, prefix: str) -> None:
+    """The operator (``--operator``): its own process, as a headset PC is. Streams the left hand
+    at 60 Hz with the deadman held once told to go, then prints its put times (perf_counter:
+    CLOCK_MONOTONIC, one clock for every process on the machine)."""
+    session = zenoh.open(peer_config(listen=[f"tcp/127.0.0.1:{op_port}"]))
+    pose_pub = session.declare_publisher(f"{prefix}/teleop/left/pose")
+    joy_pub = session.declare_publisher(f"{prefix}/teleop/left/joy")
+    print("ready", flush=True)
+    sys.stdin.readline()  # go
+    puts: list[float] = []
+    t0 = time.monotonic()
+    k = 0
+    base = np.array([0.3, 0.2, 1.0])
+    while (t := time.monotonic() - t0) < seconds:
+        p = base + 0.02 * np.array([np.sin(0.5 * t), 0.0, 1.0 - np.cos(0.5 * t)])  # gentle circle
+        joy_pub.put(encode_joy(JoyInput(time.time(), (0.0,), (1, 0))))
+        payload = encode_pose_stamped(Pose(p, np.array([1.0, 0.0, 0.0, 0.0]), time.time()))
+        puts.append(time.perf_counter())
+        pose_pub.put(payload)
+        k += 1
+        time.sleep(max(0.0, t0 + k / 60.0 - time.monotonic()))
+    time.sleep(0.3)
+    pose_pub.undeclare()
+    joy_pub.undeclare()
+    session.close()
+    print(json.dumps(puts), flush=True)
+
+
 def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
     if stagger is not None:
@@ -87,24 +120,19 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
         service = service.model_copy(update={"virtual": service.virtual.model_copy(
             update={"base_port": base, "link_dir": str(tmp)})})  # fmt: skip
         sim = _start_sim(robot.config.robot, service.virtual)
-    operator = zenoh.open(peer_config(listen=[f"tcp/127.0.0.1:{op_port}"]))  # before the loop runs
+    prefix = f"adaptor/{service.name or robot.config.robot}"
+    operator = subprocess.Popen([sys.executable, __file__, "--operator", str(op_port), "--seconds", str(seconds),
+                                 "--prefix", prefix], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                text=True)  # fmt: skip
+    assert operator.stdin is not None and operator.stdout is not None
+    if "ready" not in operator.stdout.readline():
+        operator.kill()
+        raise SystemExit("bench/latency.py: the operator process did not start")
+    # The competitor figure: zenoh's own hop to a callback subscriber in this (loaded) process.
+    observer = zenoh.open(peer_config(connect=[f"tcp/127.0.0.1:{op_port}"]))
+    hops: list[float] = []
+    watch = observer.declare_subscriber(f"{prefix}/teleop/left/pose", lambda _s: hops.append(time.perf_counter()))
     node = RobotService(service, robot, devices=devices)
-    inbox = node.runtime.channels["left"].inbox
-    arrivals: list[float] = []
-    drains: list[tuple[float, int]] = []  # (time, poses drained)
-    push, drain = inbox.push, inbox.drain
-
-    def timed_push(item):  # noqa: ANN001, ANN202
-        arrivals.append(time.perf_counter())
-        push(item)
-
-    def timed_drain():  # noqa: ANN202
-        items = drain()
-        if items:
-            drains.append((time.perf_counter(), len(items)))
-        return items
-
-    inbox.push, inbox.drain = timed_push, timed_drain  # type: ignore[method-assign]
     # "Out" is the moment the driver hands the frame to its bus (python-can ``send``): a listener
     # thread on the channel would add its own wait for the interpreter to the figure.
     bus = node.runtime.arms["left"]._bus
@@ -117,59 +145,61 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
         return send(msg, timeout)
 
     bus.send = timed_send  # type: ignore[method-assign]
+    node.start()  # declares the polled pose inbox
+    inbox = node.runtime.channels["left"].inbox
+    drains: list[tuple[float, int]] = []  # (time, poses drained), in the loop's tick
+    drain = inbox.drain
 
-    # Everything that holds the interpreter for long (declarations) before the loop runs.
-    pose_pub = operator.declare_publisher("adaptor/piper/teleop/left/pose")
-    joy_pub = operator.declare_publisher("adaptor/piper/teleop/left/joy")
-    node.start()
+    def timed_drain():  # noqa: ANN202
+        items = drain()
+        if items:
+            drains.append((time.perf_counter(), len(items)))
+        return items
+
+    inbox.drain = timed_drain  # type: ignore[method-assign]
     time.sleep(1.0)
-    puts: list[float] = []
-    t0 = time.monotonic()
-    k = 0
-    base = np.array([0.3, 0.2, 1.0])
-    while (t := time.monotonic() - t0) < seconds:
-        p = base + 0.02 * np.array([np.sin(0.5 * t), 0.0, 1.0 - np.cos(0.5 * t)])  # gentle circle
-        joy_pub.put(encode_joy(JoyInput(time.time(), (0.0,), (1, 0))))
-        payload = encode_pose_stamped(Pose(p, np.array([1.0, 0.0, 0.0, 0.0]), time.time()))
-        puts.append(time.perf_counter())
-        pose_pub.put(payload)
-        k += 1
-        time.sleep(max(0.0, t0 + k / 60.0 - time.monotonic()))
-    time.sleep(0.3)
+    operator.stdin.write("go\n")
+    operator.stdin.flush()
+    out, _ = operator.communicate(timeout=seconds + 30)
+    puts = json.loads(out.strip().splitlines()[-1])
     st = node.loop.statistics()
     events = [e.kind.value for e in node.loop.monitor.events]
-    pose_pub.undeclare()
-    joy_pub.undeclare()
+    watch.undeclare()
+    observer.close()
     node.stop()
-    operator.close()
     if sim is not None:
         sim.terminate()
         sim.communicate(timeout=20)
     shutil.rmtree(tmp, ignore_errors=True)
 
-    n = min(len(puts), len(arrivals))
-    hop = (np.array(arrivals[:n]) - np.array(puts[:n])) * 1e3
-    # pose i was consumed by the first drain after its arrival; its frame is the first 0x155 after that drain
+    n = min(len(puts), len(hops))
+    hop = (np.array(hops[:n]) - np.array(puts[:n])) * 1e3
+    # The loop drains poses in the order they were put (none is lost at 60 Hz): pose i left
+    # the inbox in the first drain whose running count passes i; its frame is the first 0x155
+    # sent after that drain.
+    drained = np.cumsum([c for _, c in drains])
     drain_t = np.array([d for d, _ in drains])
     frame_t = np.array(frames)
-    lat = []
-    for i in range(n):
-        j = np.searchsorted(drain_t, arrivals[i])
-        if j >= len(drain_t):
-            continue
+    lat, waits, computes = [], [], []
+    for i in range(min(len(puts), int(drained[-1]) if drained.size else 0)):
+        j = int(np.searchsorted(drained, i + 1))
         f = np.searchsorted(frame_t, drain_t[j])
         if f < len(frame_t):
             lat.append((frame_t[f] - puts[i]) * 1e3)
+            waits.append((drain_t[j] - puts[i]) * 1e3)  # transport + the wait for the tick
+            computes.append((frame_t[f] - drain_t[j]) * 1e3)  # the tick, from the drain to the frame
     if not lat or not n:
         raise SystemExit(f"bench/latency.py: no pose could be matched to a bus frame ({len(puts)} sent, "
-                         f"{len(arrivals)} received, {len(drains)} drains, {len(frames)} frames)")
+                         f"{len(hops)} observed, {len(drains)} drains, {len(frames)} frames)")
     lat_a = np.array(lat)
     period_ms = node.loop.period_s * 1e3
     return {
         "pose_to_bus_ms_p50": float(np.percentile(lat_a, 50)), "pose_to_bus_ms_p99": float(np.percentile(lat_a, 99)),
         "control_period_ms": period_ms, "target_ms": period_ms + 0.5, "devices": devices,
         "zenoh_hop_ms_p50": float(np.percentile(hop, 50)), "zenoh_hop_ms_p99": float(np.percentile(hop, 99)),
-        "poses": len(puts), "received": len(arrivals), "matched": len(lat),
+        "put_to_drain_ms_p50": float(np.percentile(waits, 50)), "put_to_drain_ms_p99": float(np.percentile(waits, 99)),
+        "drain_to_bus_ms_p50": float(np.percentile(computes, 50)), "drain_to_bus_ms_p99": float(np.percentile(computes, 99)),
+        "poses": len(puts), "received": node.counters.poses, "matched": len(lat),
         "loop_period_p99_ms": st.period_p99_s * 1e3, "loop_compute_p99_ms": st.compute_p99_s * 1e3,
         "missed_deadlines": st.missed_deadlines, "safety_events": len(events),
         "safety_event_kinds": ",".join(sorted(set(events))),
@@ -183,15 +213,22 @@ def main() -> None:
     parser.add_argument("--devices", choices=("virtual", "external"), default="virtual",
                         help="virtual: devices in the service process; external: an adaptor sim process")
     parser.add_argument("--switch-interval-ms", type=float, help="sys.setswitchinterval for this run")
+    parser.add_argument("--operator", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the child process
+    parser.add_argument("--prefix", default="adaptor/piper", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.operator is not None:
+        _operator(args.operator, args.seconds, args.prefix)
+        return
     if args.switch_interval_ms is not None:
         sys.setswitchinterval(args.switch_interval_ms / 1e3)
     r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices)
     print(f"Teleop latency through adaptor serve: PIPER, virtual CAN, zenoh on 127.0.0.1, 60 Hz poses, "
           f"devices {args.devices}, {args.seconds:g} s ({platform.machine()}, Python {platform.python_version()})")  # fmt: skip
     print(f"{'stage':44s}{'median ms':>10s}{'p99 ms':>10s}")
-    print(f"{'zenoh hop (put -> inbox; the transport floor)':44s}{r['zenoh_hop_ms_p50']:10.3f}{r['zenoh_hop_ms_p99']:10.3f}")
+    print(f"{'zenoh hop (put -> a callback in this process)':44s}{r['zenoh_hop_ms_p50']:10.3f}{r['zenoh_hop_ms_p99']:10.3f}")
     print(f"{'pose put -> first CAN joint frame (0x155)':44s}{r['pose_to_bus_ms_p50']:10.3f}{r['pose_to_bus_ms_p99']:10.3f}")
+    print(f"{'  of which put -> drained by a tick':44s}{r['put_to_drain_ms_p50']:10.3f}{r['put_to_drain_ms_p99']:10.3f}")
+    print(f"{'  of which drained -> frame (tick compute)':44s}{r['drain_to_bus_ms_p50']:10.3f}{r['drain_to_bus_ms_p99']:10.3f}")
     print(f"control period {r['control_period_ms']:.1f} ms; target p99 <= {r['target_ms']:.1f} ms; "
           f"{r['matched']}/{r['poses']} poses matched; loop period p99 {r['loop_period_p99_ms']:.2f} ms, "
           f"compute p99 {r['loop_compute_p99_ms']:.2f} ms, missed deadlines {r['missed_deadlines']}, "

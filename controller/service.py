@@ -18,7 +18,9 @@ cancel, ``instruction``), ``status``. An unknown command, a wrong type or a comm
 mode does not allow is answered ``{"ok": false, "error": "..."}`` and counted; so is a malformed
 pose or joy payload (counted, logged once per hundred, never raised into zenoh).
 
-Threads: zenoh delivers in its own threads; everything that touches the arms' command state
+Threads: poses wait in zenoh's own queue and the loop drains them at each tick
+(:mod:`controller.teleop_intake`: no callback has to wait for the interpreter on the way in);
+joy and commands are delivered in zenoh's threads; everything that touches the arms' command state
 goes through the loop's own tick (:meth:`ControlLoop._call`), and the service's mode is guarded
 by one lock. The clutch is the loop's: a deadman press engages the arm, whose channel takes the
 hand-to-TCP offset at the next fresh pose; motion scaling is applied to the hand stream about
@@ -67,6 +69,7 @@ from .systemd import LoopHealthWatchdog, Notifier, watchdog_interval_s
 from .task_queue import TaskQueue, TaskQueueAPI
 from .task_worker import AdaptorChunkPolicy, TaskWorker
 from .teleop import OperatorInput, TeleopState
+from .teleop_intake import OperatorClock, PolledInbox
 from .zenoh_session import open_session
 
 __all__ = ["CommandError", "Mode", "RobotService", "ServiceCounters"]
@@ -152,6 +155,7 @@ class RobotService:
         self._lock = threading.RLock()
         self._disabled = False
         self._hands = {arm: _Hand() for arm in self.arms}
+        self._operator_clocks = {arm: OperatorClock() for arm in self.arms}
         self._mode = Mode.IDLE
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -178,9 +182,13 @@ class RobotService:
         self._session = open_session(self.config.zenoh, self.base_dir)
         s = self._session
         self._claim_name(s)
+        size = self.config.teleop.inbox_size
         for arm in self.arms:
-            self._declared.append(s.declare_subscriber(f"{self.prefix}/teleop/{arm}/pose",
-                                                       lambda sample, a=arm: self._on_pose(a, sample)))  # fmt: skip
+            # Poses wait in zenoh's own queue (filled without the interpreter) until the loop
+            # drains it at its next tick: no hand-off to a Python callback on the way in.
+            sub = s.declare_subscriber(f"{self.prefix}/teleop/{arm}/pose", zenoh.handlers.RingChannel(size))
+            self._declared.append(sub)
+            self.runtime.channels[arm].inbox = PolledInbox(size, lambda a=arm, sub=sub: self._poll_poses(a, sub))
             self._declared.append(s.declare_subscriber(f"{self.prefix}/teleop/{arm}/joy",
                                                        lambda sample, a=arm: self._on_joy(a, sample)))  # fmt: skip
         self._declared.append(s.declare_queryable(f"{self.prefix}/command", self._on_command))
@@ -402,13 +410,31 @@ class RobotService:
         if n == 1 or n % 100 == 0:
             _log.warning("rejected %s (%d rejections so far): %s", what, n, err)
 
-    def _on_pose(self, arm: str, sample: zenoh.Sample) -> None:
+    def _poll_poses(self, arm: str, sub: Any) -> list[OperatorInput]:
+        """The poses for ``arm`` that zenoh received since the last tick (runs in the loop's tick)."""
+        items: list[OperatorInput] = []
+        now = None
+        while True:
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:  # undeclared at shutdown: no more input (the arm holds)
+                return items
+            if sample is None:
+                return items
+            if now is None:
+                now = self.loop.clock.now()
+            item = self._pose_input(arm, sample.payload.to_bytes(), now)
+            if item is not None:
+                items.append(item)
+
+    def _pose_input(self, arm: str, payload: bytes, received_s: float) -> OperatorInput | None:
+        """One PoseStamped payload as the arm's input, or ``None`` (counted) when malformed."""
         try:
-            stamped = decode_pose_stamped(sample.payload.to_bytes())
+            stamped = decode_pose_stamped(payload)
         except MessageError as err:
             self.counters.rejected_poses += 1
             self._reject(f"pose for {arm}", err)
-            return
+            return None
         self.counters.poses += 1
         hand = self._hands[arm]
         p = np.asarray(stamped.pose.position_m, dtype=float)
@@ -417,9 +443,9 @@ class RobotService:
             if hand.anchor_m is None:
                 hand.anchor_m = p.copy()
             p = hand.anchor_m + scale * (p - hand.anchor_m)
-        # The loop's filter works on its own clock: stamp on arrival (operator clocks differ).
-        pose = Pose(p, np.asarray(stamped.pose.quat_wxyz, dtype=float), self.loop.clock.now())
-        self.runtime.channels[arm].inbox.push(OperatorInput(pose, hand.gripper))
+        # The loop's filter works on its own clock: the operator's stamp, mapped onto it.
+        stamp_s = self._operator_clocks[arm].to_local(stamped.pose.stamp_s, received_s)
+        return OperatorInput(Pose(p, np.asarray(stamped.pose.quat_wxyz, dtype=float), stamp_s), hand.gripper)
 
     def _on_joy(self, arm: str, sample: zenoh.Sample) -> None:
         try:

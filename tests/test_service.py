@@ -81,8 +81,10 @@ def _tcp(node: RobotService, arm: str) -> np.ndarray:
     return pin.updateFramePlacement(p.model, data, p.tcp_frame_id).translation.copy()
 
 
-def _stream(session: zenoh.Session, arm: str, seconds: float, rise_m: float, deadman: bool = True) -> None:
-    """Operator: deadman held, the hand rising ``rise_m`` over ``seconds`` at 60 Hz."""
+def _stream(session: zenoh.Session, arm: str, seconds: float, rise_m: float, deadman: bool = True,
+            clock_offset_s: float = 0.0) -> None:
+    """Operator: deadman held, the hand rising ``rise_m`` over ``seconds`` at 60 Hz; its stamps
+    come from a clock ``clock_offset_s`` off the robot's."""
     pose_pub = session.declare_publisher(f"adaptor/piper/teleop/{arm}/pose")
     joy_pub = session.declare_publisher(f"adaptor/piper/teleop/{arm}/joy")
     start = np.array([0.3, 0.2, 1.0])  # the hand's own frame: the clutch maps it onto the TCP
@@ -90,7 +92,7 @@ def _stream(session: zenoh.Session, arm: str, seconds: float, rise_m: float, dea
     while (t := time.monotonic() - t0) < seconds:
         p = start + [0.0, 0.0, rise_m * min(t / seconds, 1.0)]
         joy_pub.put(encode_joy(JoyInput(time.time(), (0.0,), (1 if deadman else 0, 0))))
-        pose_pub.put(encode_pose_stamped(Pose(p, np.array([1.0, 0.0, 0.0, 0.0]), time.time())))
+        pose_pub.put(encode_pose_stamped(Pose(p, np.array([1.0, 0.0, 0.0, 0.0]), time.time() + clock_offset_s)))
         time.sleep(1 / 60)
     pose_pub.undeclare()
     joy_pub.undeclare()
@@ -114,6 +116,26 @@ def test_teleop_over_zenoh_moves_the_simulated_arm_and_joint_states_are_publishe
     assert len(js.names) == 12 and js.names[0] == "left/joint1" and np.all(np.isfinite(js.position_rad))
     sub_j.undeclare()
     sub_s.undeclare()
+
+
+def test_poses_are_timed_by_the_operators_stamps_on_any_clock(served):
+    node, op = served
+    before = _tcp(node, "left")
+    _stream(op, "left", 1.0, 0.03, clock_offset_s=-5000.0)  # an operator PC whose clock is far off
+    time.sleep(0.4)
+    assert _tcp(node, "left")[2] - before[2] > 0.02  # followed all the same
+    # A pose stamped before the last one is out of order, whatever order it arrived in: the
+    # filter rejects it instead of taking it as the newest hand.
+    flt = node.runtime.channels["left"].filter
+    rejected = flt.counters.rejected_out_of_order
+    pub = op.declare_publisher("adaptor/piper/teleop/left/pose")
+    now = time.time()
+    for stamp in (now, now - 0.05):
+        pub.put(encode_pose_stamped(Pose(np.array([0.3, 0.2, 1.03]), np.array([1.0, 0.0, 0.0, 0.0]), stamp)))
+        time.sleep(0.02)
+    time.sleep(0.1)
+    assert flt.counters.rejected_out_of_order == rejected + 1
+    pub.undeclare()
 
 
 def test_recording_yields_an_intent_with_keyframes_and_a_readable_episode(served):
