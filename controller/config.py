@@ -218,12 +218,20 @@ DevicesMode = Literal["virtual", "external", "hardware", "direct"]
 
 
 class VirtualDevicesConfig(ConfigModel):
-    """Where ``adaptor sim`` serves the virtual devices for ``devices: external``."""
+    """The virtual devices: the task scene they simulate, and where ``adaptor sim`` serves them
+    for ``devices: external``."""
 
     base_port: int = Field(47100, ge=1024, le=65000)
     """First 127.0.0.1 port; arm i of the robot uses ``base_port + 10 * i`` and the next few."""
     link_dir: str | None = None
     """Folder of the ViperX pty symlinks (default: the system's temporary folder)."""
+    task: Literal["transfer_cube", "insertion"] | None = None
+    """An ALOHA simulated task (``sim.aloha_tasks``) whose objects the physics holds, the arms
+    starting in its start pose; the service then judges each assisted task by the task's own
+    success check (its top reward) instead of waiting for an operator's confirmation. Needs
+    the ALOHA robot file and ``devices: virtual`` (the check reads the physics' contacts)."""
+    seed: int = Field(0, ge=0)
+    """Seed of the task's object poses (gym-aloha's sampler): operator and service see one scene."""
 
 
 def _loopback_or_explicit(endpoints: list[str], what: str) -> list[str]:
@@ -439,7 +447,12 @@ def load_service_config(path: str | Path) -> tuple[ServiceConfig, LoadedRobot]:
         robot_path = path.parent / robot_path
     if not robot_path.exists():
         raise config_error(path, root, ("robot_config",), f"names {robot_path}, which does not exist")
-    return service, load_robot_config(robot_path)
+    robot = load_robot_config(robot_path)
+    if service.virtual.task is not None and (robot.config.robot != "aloha" or set(robot.arm_specs) != {"left", "right"}):
+        raise config_error(path, root, ("virtual", "task"),
+                           f"null for this robot: an ALOHA task needs the ALOHA robot (arms left and right); "
+                           f"{robot_path} is {robot.config.robot!r} with arms {sorted(robot.arm_specs)}")  # fmt: skip
+    return service, robot
 
 
 def safety_log_dir(service: ServiceConfig, service_path: str | Path | None = None) -> Path | None:

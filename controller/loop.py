@@ -240,6 +240,7 @@ class ControlLoop:
         now = self.clock.now()
         if source is None:
             self.sources.pop(arm, None)
+            self.monitor.set_joint_space(arm, False)
             self.monitor.hold(arm, None, now)
             return
         state = self.arms[arm].read(now)
@@ -247,6 +248,7 @@ class ControlLoop:
             self.channels[arm].anchor(state)
         self.channels[arm].disengage()
         self.sources[arm] = source
+        self.monitor.set_joint_space(arm, True)
 
     def estop(self, reason: str = "emergency stop requested") -> None:
         """Emergency stop (category 1) at the next tick: decelerate, then disable. Latched."""

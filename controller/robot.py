@@ -80,8 +80,12 @@ def open_arms(
         raise ValueError(f"{robot.path}: mixing the mujoco driver with protocol drivers needs devices: direct")
     virtual: VirtualRobot | None = None
     endpoints: dict[str, dict[str, Any]] = {name: {} for name in drivers}
+    task = service.virtual.task
+    if task is not None and devices != "virtual":
+        raise ValueError(f"virtual.task {task!r} needs devices: virtual (the service reads the scene's contacts "
+                         f"to judge its tasks), got devices {devices!r}")  # fmt: skip
     if devices == "virtual":
-        virtual = start_virtual_robot(robot)
+        virtual = start_virtual_robot(robot, task=task, seed=service.virtual.seed)
         endpoints = virtual.endpoints
     elif devices == "external":
         endpoints = {

@@ -170,8 +170,12 @@ class RobotService:
         self.loop_error: BaseException | None = None
         self.last_intent: dict[str, Any] | None = None
         self.worker: TaskWorker | None = None
-        self.success_check: Callable[[], bool] | None = None
-        """Set by a simulation to judge assisted tasks (None: the operator confirms)."""
+        virtual = self.runtime.virtual
+        self.success_check: Callable[[], bool] | None = (
+            virtual.task_succeeded if virtual is not None and virtual.task is not None else None
+        )
+        """Judges assisted tasks: the simulated task's own check (``virtual.task``); None: the
+        operator confirms, as on hardware."""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:

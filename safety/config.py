@@ -77,6 +77,12 @@ class SafetyConfig(ConfigModel):
     """Condition number above which approaching motion slows; default: the robot's own."""
     singularity_hard: float | None = Field(None, gt=1)
     """Condition number above which approaching motion halts."""
+    singularity_joint_space: bool = True
+    """Whether the singularity band also slows and halts joint-space sources (an assisted
+    policy's joint targets). Teleop's Cartesian commands always get it: its IK asks for ever
+    larger joint speeds there. A joint trajectory moves through a singular configuration
+    within its joint limits; turn this off for a robot whose tasks cross one (ALOHA: gym-aloha's
+    Transfer Cube motion crosses the ViperX wrist singularity, wrist_angle = 0)."""
     event_history: int = Field(1000, ge=10, le=1_000_000)
     """Safety events kept in the ring buffer that is written out when a fault latches."""
 

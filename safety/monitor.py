@@ -56,7 +56,9 @@ class ScaleProvider(Protocol):
     """A check that slows or halts motion (singularity, proximity, workspace).
 
     ``scales`` gets every arm's current command and requested next command and returns, per
-    arm it has an opinion on, ``(scale in [0, 1], kind, value, limit, detail)``.
+    arm it has an opinion on, ``(scale in [0, 1], kind, value, limit, detail)``. A provider with
+    a true ``cartesian_only`` attribute is asked only about arms driven by Cartesian commands
+    (teleop's IK), not about arms a joint-space source drives (:meth:`SafetyMonitor.set_joint_space`).
     """
 
     def scales(
@@ -129,6 +131,8 @@ class SafetyMonitor:
             for name, spec in specs.items()
         }
         self.scale_providers = scale_providers
+        self.joint_space: set[str] = set()
+        """Arms whose commands come from a joint-space source (an assisted policy), not IK."""
         self._gripper: dict[str, float | None] = {name: None for name in specs}
         self._hold: dict[str, str | None] = {name: None for name in specs}  # reason the arm holds
         self._ramp_until: dict[str, float] = {name: -math.inf for name in specs}
@@ -242,6 +246,19 @@ class SafetyMonitor:
         self._ramp_until[arm] = now_s + cfg.ramp_s
         return True
 
+    def set_joint_space(self, arm: str, on: bool) -> None:
+        """Mark ``arm`` as driven by joint-space commands (``on``) or by teleop's IK again.
+
+        A joint-space source moves every joint within its limits whatever the Jacobian, so a
+        check that guards an inverted Jacobian may leave it alone (a ``cartesian_only``
+        provider: the singularity band with ``safety.singularity_joint_space: false``); the
+        proximity, workspace and joint-limit checks always apply.
+        """
+        if on:
+            self.joint_space.add(arm)
+        else:
+            self.joint_space.discard(arm)
+
     # -- the tick ----------------------------------------------------------------------------
     def check(
         self,
@@ -301,8 +318,12 @@ class SafetyMonitor:
                 q_next[arm] = self._lookahead(arm, q_now[arm], cmd.position_rad)
         scales = {arm: self._ramp(arm, now_s) for arm in commands}
         if q_next:
+            cartesian = {a: q for a, q in q_next.items() if a not in self.joint_space}
             for provider in self.scale_providers:
-                for arm, (scale, kind, value, limit, detail) in provider.scales(q_now, q_next).items():
+                asked = cartesian if getattr(provider, "cartesian_only", False) else q_next
+                if not asked:
+                    continue
+                for arm, (scale, kind, value, limit, detail) in provider.scales(q_now, asked).items():
                     if arm in scales:
                         slowed = scale < 1.0
                         self._episode(arm, kind, slowed, now_s, -1, value, limit, detail)

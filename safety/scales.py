@@ -34,10 +34,19 @@ def _out(decisions: Mapping[str, ScaleDecision], kind: SafetyEventKind) -> Scale
 
 
 class SingularityScale:
-    """Slows an arm approaching a singular configuration, halts it at the hard threshold."""
+    """Slows an arm approaching a singular configuration, halts it at the hard threshold.
 
-    def __init__(self, monitor: SingularityMonitor) -> None:
+    Near a singularity the IK asks for ever larger joint speeds for a small TCP motion, which
+    is what the band guards against (MoveIt Servo's singularity check). A joint-space
+    trajectory (an assisted policy's targets) has no Jacobian to invert: its joints can move
+    through the singular configuration within their limits, as a joint trajectory controller
+    moves them. ``cartesian_only`` (``safety.singularity_joint_space: false``) leaves such arms
+    alone.
+    """
+
+    def __init__(self, monitor: SingularityMonitor, cartesian_only: bool = False) -> None:
         self.monitor = monitor
+        self.cartesian_only = cartesian_only
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
         q_now, q_next = _writable(q_now), _writable(q_next)
@@ -82,7 +91,8 @@ def build_scale_providers(
 ) -> tuple[SingularityScale | ProximityScale | WorkspaceScale, ...]:
     """The checks ``config`` asks for on this robot (thresholds default to the robot's own)."""
     providers: list[SingularityScale | ProximityScale | WorkspaceScale] = [
-        SingularityScale(SingularityMonitor(description, config.singularity_lower, config.singularity_hard)),
+        SingularityScale(SingularityMonitor(description, config.singularity_lower, config.singularity_hard),
+                         cartesian_only=not config.singularity_joint_space),
         ProximityScale(ProximityMonitor(
             description, ProximityConfig(slow_distance_m=config.slow_distance_m, stop_distance_m=config.stop_distance_m,
                                          table_z_m=config.table_z_m),

@@ -39,6 +39,7 @@ import numpy as np
 from drivers import ArmSpec, ConfigModel
 from drivers.description import RobotDescription
 
+from .aloha_tasks import AlohaTask, make_task
 from .mujoco_arm import MujocoArm
 from .mujoco_sim import MujocoSim
 
@@ -125,13 +126,22 @@ class VirtualRobot:
         sim: the physics (on wall time) every device's arm lives in.
         devices: arm name -> virtual device (``VirtualPiper``, ``VirtualRealman``, ``VirtualViperX``).
         endpoints: arm name -> bus-config keys a driver needs to reach that device.
+        task: the ALOHA task whose objects the physics holds, if any.
     """
 
     sim: MujocoSim
     devices: dict[str, Any]
     endpoints: dict[str, dict[str, Any]]
+    task: AlohaTask | None = None
     _closers: list[Any] = field(default_factory=list)
     _stopped: bool = False
+
+    def task_succeeded(self) -> bool:
+        """Whether the task's success check passes in the physics now (False without a task)."""
+        if self.task is None:
+            return False
+        with self.sim.lock:
+            return self.task.success(self.sim)
 
     def stop(self) -> None:
         if self._stopped:
@@ -152,17 +162,18 @@ class VirtualRobot:
 
 
 def start_virtual_robot(
-    robot: RobotSetup, *, cross_process: bool = False, base_port: int = 47100, link_dir: str | None = None
-) -> VirtualRobot:
+    robot: RobotSetup, *, cross_process: bool = False, base_port: int = 47100, link_dir: str | None = None,
+    task: str | None = None, seed: int = 0,
+) -> VirtualRobot:  # fmt: skip
     """Start the virtual devices of a loaded robot config (its arms' drivers, home and buses).
 
-    ``cross_process``, ``base_port``, ``link_dir``: see :func:`start_virtual_devices`.
+    ``cross_process``, ``base_port``, ``link_dir``, ``task``, ``seed``: see :func:`start_virtual_devices`.
     """
     cfg = robot.config
     return start_virtual_devices(
         robot.description, robot.arm_specs, {name: arm.driver for name, arm in cfg.arms.items()},
         home_rad=cfg.home_rad, buses=robot.buses, robot_name=cfg.robot, cross_process=cross_process,
-        base_port=base_port, link_dir=link_dir,
+        base_port=base_port, link_dir=link_dir, task=task, seed=seed,
     )  # fmt: skip
 
 
@@ -177,6 +188,8 @@ def start_virtual_devices(
     cross_process: bool = False,
     base_port: int = 47100,
     link_dir: str | None = None,
+    task: str | None = None,
+    seed: int = 0,
 ) -> VirtualRobot:
     """Build the physics and one virtual device per arm, start them, and return the handle.
 
@@ -191,9 +204,13 @@ def start_virtual_devices(
         cross_process: serve on the :func:`external_endpoint` endpoints, for a controller in
             another process.
         base_port, link_dir: see :func:`external_endpoint`.
+        task: an ALOHA task (``sim.aloha_tasks``) to add to the scene: its objects at poses drawn
+            with gym-aloha's sampler from ``seed``, the arms in the task's start pose (instead
+            of ``home_rad``), as an episode of that task starts.
 
     Raises:
         ValueError: an arm's driver has no virtual device.
+        KeyError: an unknown task.
         OSError: a port or link is taken (another ``adaptor sim`` may be running).
     """
     for name in arm_specs:
@@ -202,8 +219,12 @@ def start_virtual_devices(
                 f"arm {name!r}: driver {drivers.get(name)!r} has no virtual device; "
                 f"expected one of {', '.join(VIRTUAL_DRIVERS)}"
             )
-    sim = MujocoSim(description, None if home_rad is None else np.asarray(home_rad, dtype=np.float64))
-    robot = VirtualRobot(sim=sim, devices={}, endpoints={})
+    scene = make_task(task) if task is not None else None
+    sim = MujocoSim(description, None if home_rad is None else np.asarray(home_rad, dtype=np.float64),
+                    extend=scene.extend if scene is not None else None)  # fmt: skip
+    if scene is not None:
+        scene.reset(sim, np.random.RandomState(seed))
+    robot = VirtualRobot(sim=sim, devices={}, endpoints={}, task=scene)
     tag = f"{robot_name}-{os.getpid()}-{next(_instance)}"
     try:
         for index, (name, spec) in enumerate(arm_specs.items()):

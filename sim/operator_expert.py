@@ -14,13 +14,20 @@ It is a :class:`ScriptedPolicy`, so :func:`sim.scripted_experts.run_episode` run
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import mujoco
 import numpy as np
 
+from drivers import ArmSpec
+from drivers.description import RobotDescription
+
+from .aloha_tasks import make_task
 from .expert_path import ExpertPath
 from .operator import OperatorProficiency, SimulatedOperator
-from .scripted_experts import DT_S, ExpertObservation, ScriptedPolicy, Waypoint
+from .scripted_experts import DT_S, EXPERTS, ExpertObservation, ScriptedPolicy, Waypoint, _Rig, make_rig
 
-__all__ = ["OperatorExpert"]
+__all__ = ["OperatorExpert", "HandStream", "expert_hand_streams"]
 
 
 class OperatorExpert(ScriptedPolicy):
@@ -70,3 +77,52 @@ class OperatorExpert(ScriptedPolicy):
             np.array([s.stamp_s for s in samples]), np.array([s.pose.position_m for s in samples]),
             np.array([s.pose.quat_wxyz for s in samples]), np.array([s.gripper for s in samples]),
         )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class HandStream:
+    """One hand's samples as a teleop receiver gets them: stamps [s] from the stream's start,
+    the TCP target in the world frame (position (N, 3) [m], quaternion ``wxyz`` (N, 4)) and the
+    gripper opening 0 closed .. 1 open (N,)."""
+
+    stamps_s: np.ndarray
+    position_m: np.ndarray
+    quat_wxyz: np.ndarray
+    gripper: np.ndarray
+
+
+def expert_hand_streams(
+    task_name: str, description: RobotDescription, arm_specs: dict[str, ArmSpec], seed: int,
+    proficiency: OperatorProficiency | None = None,
+) -> dict[str, HandStream]:  # fmt: skip
+    """What a simulated operator streams to tele-operate one episode of an ALOHA task, per arm.
+
+    The operator sees the scene the virtual devices build from the same ``seed`` (gym-aloha's
+    object sampler) and traces the task's scripted expert from the arms' start pose with the
+    delays and noise of ``proficiency`` (:class:`OperatorExpert`, ``adaptor eval``'s operator),
+    each sample mapped from the expert's mocap frame to the TCP, the frame the service's
+    clutch and IK work in.
+
+    Raises:
+        KeyError: an unknown task.
+    """
+    task = make_task(task_name)
+    sim, arms = make_rig(task, description, arm_specs)
+    try:
+        poses = task.reset(sim, np.random.RandomState(seed))
+        rig = _Rig(sim, arms)
+        start = {a: rig.tcp_to_mocap(a, *arms[a].tcp_pose(), 0.0) for a in arms}
+        operator = OperatorExpert(EXPERTS[task_name](), proficiency, seed=seed)
+        operator.act(ExpertObservation(0, poses, start))  # draws the operator's streams
+        out: dict[str, HandStream] = {}
+        for arm, (stamps, pos, quat, grip) in operator._streams.items():
+            tcp_p, tcp_q = np.empty_like(pos), np.empty_like(quat)
+            for i in range(len(stamps)):
+                p, rot = rig.mocap_to_tcp(arm, Waypoint(0, pos[i], quat[i], float(grip[i])))
+                tcp_p[i] = p
+                mujoco.mju_mat2Quat(tcp_q[i], rot.reshape(9))
+            out[arm] = HandStream(stamps, tcp_p, tcp_q, np.clip(grip, 0.0, 1.0))
+        return out
+    finally:
+        for arm in arms.values():
+            arm.close()

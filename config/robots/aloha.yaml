@@ -35,6 +35,9 @@ home_rad: [0.0, -0.96, 1.16, 0.0, -0.6, 0.0]
 # Safety (safety/config.py; defaults for everything not set here). Each TCP stays in its box
 # (world frame, m): over the shared table between the arms, above its top.
 safety:
+  # gym-aloha's tasks cross the wrist singularity in joint space (Transfer Cube at ~1 s): the
+  # singularity band keeps guarding teleop's IK, not the policy's joint targets.
+  singularity_joint_space: false
   workspace:
     left:  {min_xyz_m: [-0.60, 0.0, 0.0], max_xyz_m: [0.30, 1.0, 0.70]}
     right: {min_xyz_m: [-0.30, 0.0, 0.0], max_xyz_m: [0.60, 1.0, 0.70]}

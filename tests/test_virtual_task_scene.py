@@ -1,0 +1,98 @@
+"""The virtual devices in an ALOHA task's scene (``virtual.task``), and the scene judging a task."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from controller.config import load_robot_config, load_service_config
+from controller.service import RobotService
+from drivers import ConfigError
+from sim.aloha_tasks import START_ARM_POSE_RAD, make_task
+from sim.devices import start_virtual_robot
+from sim.operator_expert import expert_hand_streams
+from sim.scripted_experts import EXPERTS, make_rig, run_episode
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def aloha():
+    return load_robot_config(ROOT / "config" / "robots" / "aloha.yaml")
+
+
+def _success_state(robot, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Physics (qpos, qvel, ctrl) of the first tick at which the scripted expert has handed
+    the cube over (reward 4), in a lock-step sim of the same scene."""
+    task = make_task("transfer_cube")
+    sim, arms = make_rig(task, robot.description, robot.arm_specs)
+    found: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def watch(step, qpos, executed):  # noqa: ANN001, ANN202
+        if not found and task.success(sim):
+            found.append((sim.data.qpos.copy(), sim.data.qvel.copy(), sim.data.ctrl.copy()))
+        return None
+
+    episode = run_episode(task, EXPERTS["transfer_cube"](), sim, arms, np.random.RandomState(seed), takeover=watch)
+    assert episode.success and found
+    return found[0]
+
+
+def test_the_virtual_devices_hold_the_tasks_scene_and_judge_it(aloha):
+    qpos, qvel, ctrl = _success_state(aloha, SEED)
+    robot = start_virtual_robot(aloha, task="transfer_cube", seed=SEED)
+    try:
+        sim, task = robot.sim, robot.task
+        assert task is not None and task.name == "transfer_cube"
+        # The cube where gym-aloha's sampler puts it for this seed; the arms in the task's start pose.
+        drawn = task.sample_object_poses(np.random.RandomState(SEED))["box"]
+        assert np.allclose(task.object_poses(sim)["box"].xyz_m, drawn.xyz_m, atol=2e-3)
+        joints = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+        for arm in ("left", "right"):
+            with sim.lock:
+                q = [sim.data.qpos[sim.model.joint(f"vx300s_{arm}/{j}").qposadr[0]] for j in joints]
+            assert np.allclose(q, START_ARM_POSE_RAD, atol=0.02)
+        assert not robot.task_succeeded()  # the cube lies on the table
+        with sim.lock:  # the physics of a handed-over cube: the scene says so
+            sim.data.qpos[:], sim.data.qvel[:], sim.data.ctrl[:] = qpos, qvel, ctrl
+            mujoco.mj_forward(sim.model, sim.data)
+            assert robot.task_succeeded()
+    finally:
+        robot.stop()
+
+
+def test_a_service_with_a_task_scene_is_judged_by_it_and_needs_the_aloha_robot(tmp_path, aloha):
+    service, robot = load_service_config(ROOT / "config" / "aloha-sim.yaml")
+    assert service.virtual.task == "transfer_cube" and robot.config.robot == "aloha"
+    service = service.model_copy(update={"storage": service.storage.model_copy(update={"data_dir": str(tmp_path)})})
+    node = RobotService(service, robot, service_path=ROOT / "config" / "aloha-sim.yaml")
+    try:  # the task worker gets the scene's check (no operator confirmation needed)
+        assert node.success_check == node.runtime.virtual.task_succeeded and not node.success_check()
+    finally:
+        node.runtime.close()
+        node.intents.close()
+    bad = tmp_path / "service.yaml"
+    bad.write_text(f"robot_config: {ROOT / 'config' / 'robots' / 'piper.yaml'}\nvirtual:\n  task: transfer_cube\n")
+    with pytest.raises(ConfigError, match=r"service.yaml:3.*virtual.task.*ALOHA robot"):
+        load_service_config(bad)
+
+
+def test_the_simulated_operator_streams_both_hands_from_the_arms_start(aloha):
+    streams = expert_hand_streams("transfer_cube", aloha.description, aloha.arm_specs, SEED)
+    assert set(streams) == {"left", "right"}
+    task = make_task("transfer_cube")
+    sim, arms = make_rig(task, aloha.description, aloha.arm_specs)
+    task.reset(sim, np.random.RandomState(SEED))
+    for arm, stream in streams.items():
+        assert np.all(np.diff(stream.stamps_s) > 0) and stream.stamps_s[-1] > 7.0  # the whole episode
+        assert np.linalg.norm(stream.position_m[0] - arms[arm].tcp_pose()[0]) < 0.01  # starts at the TCP
+        assert np.allclose(np.linalg.norm(stream.quat_wxyz, axis=1), 1.0)
+        assert 0.0 <= stream.gripper.min() and stream.gripper.max() > 0.9  # it opens the gripper
+    # The right hand goes down to the cube: its lowest point is within reach of the cube's top.
+    cube = task.object_poses(sim)["box"].xyz_m
+    low = streams["right"].position_m[np.argmin(streams["right"].position_m[:, 2])]
+    assert np.linalg.norm(low[:2] - cube[:2]) < 0.05 and low[2] < cube[2] + 0.06
