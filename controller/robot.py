@@ -70,6 +70,10 @@ def open_arms(
     """
     cfg = robot.config
     drivers = {name: arm.driver for name, arm in cfg.arms.items()}
+    task = service.virtual.task
+    if task is not None and devices != "virtual":
+        raise ValueError(f"virtual.task {task!r} needs devices: virtual (the service reads the scene's contacts "
+                         f"to judge its tasks), got devices {devices!r}")  # fmt: skip
     if devices == "direct" or all(d == "mujoco" for d in drivers.values()):
         sim = MujocoSim(robot.description, np.asarray(cfg.home_rad))
         arms: dict[str, Arm] = {
@@ -80,10 +84,6 @@ def open_arms(
         raise ValueError(f"{robot.path}: mixing the mujoco driver with protocol drivers needs devices: direct")
     virtual: VirtualRobot | None = None
     endpoints: dict[str, dict[str, Any]] = {name: {} for name in drivers}
-    task = service.virtual.task
-    if task is not None and devices != "virtual":
-        raise ValueError(f"virtual.task {task!r} needs devices: virtual (the service reads the scene's contacts "
-                         f"to judge its tasks), got devices {devices!r}")  # fmt: skip
     if devices == "virtual":
         virtual = start_virtual_robot(robot, task=task, seed=service.virtual.seed)
         endpoints = virtual.endpoints

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from controller.config import load_robot_config, load_service_config
+from controller.robot import build_runtime
 from controller.service import RobotService
 from drivers import ConfigError
 from sim.aloha_tasks import START_ARM_POSE_RAD, make_task
@@ -75,6 +76,8 @@ def test_a_service_with_a_task_scene_is_judged_by_it_and_needs_the_aloha_robot(t
     finally:
         node.runtime.close()
         node.intents.close()
+    with pytest.raises(ValueError, match="virtual.task 'transfer_cube' needs devices: virtual"):
+        build_runtime(service, robot, devices="direct")  # no scene to judge by: refused, not ignored
     bad = tmp_path / "service.yaml"
     bad.write_text(f"robot_config: {ROOT / 'config' / 'robots' / 'piper.yaml'}\nvirtual:\n  task: transfer_cube\n")
     with pytest.raises(ConfigError, match=r"service.yaml:3.*virtual.task.*ALOHA robot"):
