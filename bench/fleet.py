@@ -17,15 +17,12 @@ worker polls its empty queue, as an idle fleet member's would. ``assist`` is tak
 config/service.yaml (``--policy`` overrides its ``policy``: a run folder, ``replay``, or ``off``
 for no task worker and no queue at all); the header line says which.
 
-All N services are ``adaptor/piper/...`` (the key prefix is the robot file's ``robot`` kind, which
-must be one of piper/realman/aloha), exactly as in tests/test_fleet.py where two PIPER services run
-at once. So one operator zenoh session (peer, scouting off, connected to every service's
-endpoint) reaches every robot's left arm with one 60 Hz PoseStamped + Joy stream (deadman held:
-each loop does real teleop work, filter, IK, Ruckig, as bench/latency.py does for one), and
-tells the robots apart when it samples them: each service's zenoh session gets a fixed zenoh id
-(a one-line JSON5 ``zenoh.config_file``), and the ``{"cmd": "status"}`` query goes to every
-queryable (``QueryTarget.ALL``, no consolidation; zenoh's defaults would return one reply only)
-and each reply's ``replier_id`` names its service.
+Each service has its own name, ``piper-1`` .. ``piper-N`` (``service.yaml`` ``name``), as the
+robots of a fleet must: its keys are ``adaptor/piper-<i>/...``. One operator zenoh session (peer,
+scouting off, connected to every service's endpoint) streams 60 Hz PoseStamped + Joy to every
+robot's left arm (deadman held: each loop does real teleop work, filter, IK, Ruckig, as
+bench/latency.py does for one) and samples each robot's ``{"cmd": "status"}`` on its own
+command key.
 
 Measured, after a warm-up (``--warmup``, 2 s) with the stream running: per robot, between two
 status samples ``--seconds`` apart, the ticks run and the deadlines missed (``loop.ticks``,
@@ -79,7 +76,7 @@ from drivers import Pose  # noqa: E402
 from policies.transport import peer_config  # noqa: E402
 
 ROBOT_FILE = ROOT / "config" / "robots" / "piper.yaml"
-PREFIX = "adaptor/piper"
+NAME = "piper-{}"  # robot i's name (1-based)
 ARM = "left"
 TELEOP_HZ = 60.0
 STOPS = ("protective_stop", "estop")
@@ -100,7 +97,7 @@ class Service:
     """One ``adaptor serve`` process of the run."""
 
     index: int
-    zid: str
+    name: str
     endpoint: str
     config: Path
     log_path: Path
@@ -146,21 +143,20 @@ def _write_service(tmp: Path, n: int, i: int, fault_bounds: bool, policy: str | 
         robot["safety"].update({"feedback_timeout_s": 0.1, "max_missed_deadlines": 60})
         robot_path = tmp / f"robot-{i}.yaml"
         robot_path.write_text(yaml.safe_dump(robot))
-    zid = f"ada0{n:04x}{i + 1:04x}"  # fixed zenoh id: the replier_id of this service's replies
-    zenoh_file = tmp / f"zenoh-{i}.json5"
-    zenoh_file.write_text(json.dumps({"id": zid}) + "\n")
+    name = NAME.format(i + 1)
     endpoint = f"tcp/127.0.0.1:{_port()}"
     cfg["robot_config"] = str(robot_path)
+    cfg["name"] = name
     cfg["devices"] = "virtual"
     cfg["zenoh"] = {"listen": [endpoint], "connect": [], "mode": "peer", "multicast_scouting": False,
-                    "gossip_scouting": False, "config_file": str(zenoh_file)}  # fmt: skip
+                    "gossip_scouting": False}  # fmt: skip
     cfg["virtual"] = {"base_port": 20000 + _port() % 20000}  # unused by the in-process PIPER; unique anyway
     cfg["storage"] = {"data_dir": str(tmp / f"data-{i}")}
     cfg["safety_log_dir"] = str(tmp / f"safety-{i}")
     cfg["assist"] = _assist(policy)
     path = tmp / f"service-{i}.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    return Service(i, zid, endpoint, path, tmp / f"serve-{i}.log")
+    return Service(i, name, endpoint, path, tmp / f"serve-{i}.log")
 
 
 def _start(svc: Service, bound_s: float) -> None:
@@ -182,7 +178,7 @@ def _wait_ready(services: list[Service], timeout_s: float) -> None:
             if svc.proc.poll() is not None:
                 raise RuntimeError(f"service {svc.index + 1} exited with {svc.proc.returncode} while starting:\n"
                                    f"{svc.log_tail()}")  # fmt: skip
-            if "adaptor serve: piper" in svc.log_path.read_text(errors="replace"):
+            if f"adaptor serve: {svc.name} " in svc.log_path.read_text(errors="replace"):
                 pending.remove(svc)
         if pending and time.monotonic() > end:
             raise RuntimeError(f"services {[s.index + 1 for s in pending]} not ready after {timeout_s:.0f} s:\n"
@@ -231,51 +227,53 @@ def _stop(services: list[Service]) -> None:
             svc.log = None
 
 
-def _command_all(op: zenoh.Session, request: dict[str, Any], timeout_s: float = 3.0) -> dict[str, dict[str, Any]]:
-    """Send ``request`` to every service's command queryable; replier zenoh id -> reply."""
-    out: dict[str, dict[str, Any]] = {}
-    replies = op.get(f"{PREFIX}/command", payload=json.dumps(request).encode(), target=zenoh.QueryTarget.ALL,
-                     consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)  # fmt: skip
-    for reply in replies:
-        if reply.ok is None or reply.replier_id is None:
-            continue
-        out[str(reply.replier_id.zid)] = json.loads(reply.ok.payload.to_bytes())
+def _command_all(op: zenoh.Session, services: list[Service], request: dict[str, Any],
+                 timeout_s: float = 3.0) -> dict[int, dict[str, Any]]:
+    """Send ``request`` to every service's command key; service index -> reply (those that answered)."""
+    pending = {s.index: op.get(f"adaptor/{s.name}/command", payload=json.dumps(request).encode(), timeout=timeout_s)
+               for s in services}  # fmt: skip
+    out: dict[int, dict[str, Any]] = {}
+    for index, replies in pending.items():
+        for reply in replies:
+            if reply.ok is not None:
+                out[index] = json.loads(reply.ok.payload.to_bytes())
     return out
 
 
 def _status_all(op: zenoh.Session, services: list[Service], timeout_s: float) -> dict[int, dict[str, Any]]:
     """Every service's ``status`` (retried until all answered or ``timeout_s``)."""
-    by_zid = {s.zid: s for s in services}
     got: dict[int, dict[str, Any]] = {}
     end = time.monotonic() + timeout_s
     while True:
-        for zid, reply in _command_all(op, {"cmd": "status"}).items():
-            if zid in by_zid and reply.get("ok"):
-                got[by_zid[zid].index] = reply["status"]
+        missing = [s for s in services if s.index not in got]
+        for index, reply in _command_all(op, missing, {"cmd": "status"}).items():
+            if reply.get("ok"):
+                got[index] = reply["status"]
         if len(got) == len(services) or time.monotonic() > end:
             break
         time.sleep(0.1)
-    missing = [s.index + 1 for s in services if s.index not in got]
-    if missing:
-        raise RuntimeError(f"no status from services {missing} (zenoh ids {[services[m - 1].zid for m in missing]}); "
-                           f"peers seen: {[str(z) for z in op.info.peers_zid()]}")  # fmt: skip
+    missing_names = [s.name for s in services if s.index not in got]
+    if missing_names:
+        raise RuntimeError(f"no status from {missing_names}; peers seen: {[str(z) for z in op.info.peers_zid()]}")
     return got
 
 
 class Operator(threading.Thread):
-    """60 Hz left-arm poses and joy to every robot (one put reaches all), deadman held after
-    a few released frames (a press edge engages; after a stop only a new press moves the arm)."""
+    """60 Hz left-arm poses and joy to every robot (a put per robot), deadman held after a few
+    released frames (a press edge engages; after a stop only a new press moves the arm)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, services: list[Service]) -> None:
         super().__init__(name="fleet-operator", daemon=True)
-        self.pose_pub = session.declare_publisher(f"{PREFIX}/teleop/{ARM}/pose")
-        self.joy_pub = session.declare_publisher(f"{PREFIX}/teleop/{ARM}/joy")
+        self.pose_pubs = [session.declare_publisher(f"adaptor/{s.name}/teleop/{ARM}/pose") for s in services]
+        self.joy_pubs = [session.declare_publisher(f"adaptor/{s.name}/teleop/{ARM}/joy") for s in services]
         self.stop_event = threading.Event()
         self.sent = 0
         self._release_until = 5  # frames sent with the deadman released
 
     def _joy(self, pressed: bool) -> None:
-        self.joy_pub.put(encode_joy(JoyInput(time.time(), (0.0,), (1 if pressed else 0, 0))))
+        payload = encode_joy(JoyInput(time.time(), (0.0,), (1 if pressed else 0, 0)))
+        for pub in self.joy_pubs:
+            pub.put(payload)
 
     def run(self) -> None:
         base = np.array([0.3, 0.2, 1.0])  # the hand's own frame: the clutch maps it onto the TCP
@@ -286,7 +284,9 @@ class Operator(threading.Thread):
             t = time.monotonic() - t0
             self._joy(k >= self._release_until)
             p = base + 0.02 * np.array([np.sin(0.5 * t), 0.0, 1.0 - np.cos(0.5 * t)])  # gentle circle
-            self.pose_pub.put(encode_pose_stamped(Pose(p, quat, time.time())))
+            payload = encode_pose_stamped(Pose(p, quat, time.time()))
+            for pub in self.pose_pubs:
+                pub.put(payload)
             k += 1
             self.sent = k
             self.stop_event.wait(max(0.0, t0 + k / TELEOP_HZ - time.monotonic()))
@@ -302,8 +302,8 @@ class Operator(threading.Thread):
         self.stop_event.set()
         if self.is_alive():
             self.join(timeout=5.0)
-        self.pose_pub.undeclare()
-        self.joy_pub.undeclare()
+        for pub in (*self.pose_pubs, *self.joy_pubs):
+            pub.undeclare()
 
 
 def _faults(status: dict[str, Any]) -> str:
@@ -338,9 +338,9 @@ def run_fleet(n: int, seconds: float, warmup_s: float, start_timeout_s: float, f
             print("  start-up stops (reset): " + "; ".join(f"robot {i + 1} {st['mode']} ({_faults(st)})"
                                                            for i, st in sorted(first.items()) if st["mode"] in STOPS),
                   flush=True)  # fmt: skip
-            _command_all(op, {"cmd": "reset"})
+            _command_all(op, services, {"cmd": "reset"})
             time.sleep(0.5)
-        operator = Operator(op)
+        operator = Operator(op, services)
         operator.start()
         for attempt in range(1, WARMUP_TRIES + 1):
             time.sleep(warmup_s)
@@ -354,7 +354,7 @@ def run_fleet(n: int, seconds: float, warmup_s: float, start_timeout_s: float, f
                 f"robot {i + 1} {st['mode']}/{st['arms'][ARM]['teleop']} ({_faults(st)})" for i, st in sorted(lost.items())
             ) + ": reset, clutch again", flush=True)  # fmt: skip
             if any(st["mode"] in STOPS for st in lost.values()):
-                _command_all(op, {"cmd": "reset"})
+                _command_all(op, services, {"cmd": "reset"})
                 time.sleep(0.3)
             operator.reclutch()
         end = time.monotonic() + seconds

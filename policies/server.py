@@ -100,16 +100,36 @@ class RemotePolicy:
         self.last_timings: dict[str, float] = {}
 
     def _get(self, key: str, payload: bytes | None = None) -> Any:
+        t0 = time.monotonic()
         replies = self.session.get(key, payload=payload, timeout=self.timeout_s)
         for reply in replies:
             if reply.ok is not None:
                 return unpack(reply.ok.payload.to_bytes())
             err = unpack(reply.err.payload.to_bytes())
             raise RemotePolicyError(f"{key}: {err.get('error', err) if isinstance(err, dict) else err}")
+        if time.monotonic() - t0 < 0.5 * self.timeout_s:  # zenoh knew of no queryable: nothing to wait for
+            raise RemotePolicyError(f"{key}: no policy server reachable (none declared {key} to this session yet; "
+                                    "is it running, and connected?)")  # fmt: skip
         raise RemotePolicyError(f"{key}: no reply within {self.timeout_s:g} s (is the policy server running?)")
 
     def metadata(self) -> dict[str, Any]:
         return self._get(f"{self.key}/meta")
+
+    def wait_for_server(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        """The server's metadata, asked until it answers (a session that has just connected has
+        not yet heard of the server's queryables) or ``timeout_s`` passes.
+
+        Raises:
+            RemotePolicyError: no answer within ``timeout_s``.
+        """
+        end = time.monotonic() + timeout_s
+        while True:
+            try:
+                return self.metadata()
+            except RemotePolicyError:
+                if time.monotonic() >= end:
+                    raise
+                time.sleep(0.05)
 
     def __call__(self, inputs: Mapping[str, np.ndarray]) -> np.ndarray:
         t0 = time.perf_counter()

@@ -73,7 +73,9 @@ def test_a_bad_request_gets_an_error_reply_and_the_server_goes_on(sessions):
     server.close()
 
 
-def test_no_server_is_a_clear_timeout(sessions):
+def test_no_server_is_a_clear_error(sessions):
     _, client_s = sessions
-    with pytest.raises(RemotePolicyError, match="no reply"):
+    with pytest.raises(RemotePolicyError, match="no policy server reachable"):
         RemotePolicy(client_s, "nobody", timeout_s=0.3)({"state": np.zeros(14)})
+    with pytest.raises(RemotePolicyError, match="no policy server reachable"):
+        RemotePolicy(client_s, "nobody", timeout_s=0.3).wait_for_server(timeout_s=0.3)

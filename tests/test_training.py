@@ -108,6 +108,7 @@ def test_a_trained_run_gives_chunks_in_the_robot_units_locally_and_over_zenoh(tm
     try:
         server = PolicyServer(server_s, "tc", Policy.from_run(out, seed=1).infer_fn(), policy.metadata())
         remote = RemotePolicy(client_s, "tc", timeout_s=10.0)
+        remote.wait_for_server()  # the sessions have only just connected
         np.testing.assert_allclose(remote({"state": ep.qpos[19], "intent": ep.action[:20], "intent_times_s": times}),
                                    chunk, atol=1e-5)  # same seed, same first draw  # fmt: skip
         assert remote.metadata()["model"]["horizon"] == 8
