@@ -156,6 +156,7 @@ class RobotService:
         self._disabled = False
         self._hands = {arm: _Hand() for arm in self.arms}
         self._operator_clocks = {arm: OperatorClock() for arm in self.arms}
+        self._poses_logged = 0  # rejected poses at the last log line
         self._mode = Mode.IDLE
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -359,6 +360,7 @@ class RobotService:
         last_mode: Mode | None = None
         next_s = 0.0
         while not self._stop.wait(0.02):
+            self._log_rejected_poses()
             mode = self.mode
             now = time.monotonic()
             if mode is not last_mode or now >= next_s:
@@ -407,12 +409,20 @@ class RobotService:
                 _log.debug("joint_states not published: %s", err)
 
     # -- operator input -----------------------------------------------------------------------
-    def _reject(self, what: str, err: Exception) -> None:
+    def _reject(self, what: str, err: Exception, log: bool = True) -> None:
+        """Note a rejection; ``log=False`` in the control tick (the status thread logs poses)."""
         err = str(err)  # type: ignore[assignment]  # no traceback (and no zenoh query) kept alive
         self.counters.last_rejection = f"{what}: {err}"
         n = self.counters.rejected_poses + self.counters.rejected_joys + self.counters.rejected_commands
-        if n == 1 or n % 100 == 0:
+        if log and (n == 1 or n % 100 == 0):
             _log.warning("rejected %s (%d rejections so far): %s", what, n, err)
+
+    def _log_rejected_poses(self) -> None:
+        """Log the tick's pose rejections from the status thread: the first, then every hundredth."""
+        n = self.counters.rejected_poses
+        if n and (self._poses_logged == 0 or n // 100 > self._poses_logged // 100):
+            _log.warning("rejected %d pose payload(s) so far; the last rejection: %s", n, self.counters.last_rejection)
+            self._poses_logged = n
 
     def _poll_poses(self, arm: str, sub: Any) -> list[OperatorInput]:
         """The poses for ``arm`` that zenoh received since the last tick (runs in the loop's tick)."""
@@ -437,7 +447,7 @@ class RobotService:
             stamped = decode_pose_stamped(payload)
         except MessageError as err:
             self.counters.rejected_poses += 1
-            self._reject(f"pose for {arm}", err)
+            self._reject(f"pose for {arm}", err, log=False)  # no logging inside the control tick
             return None
         self.counters.poses += 1
         hand = self._hands[arm]

@@ -318,7 +318,7 @@ class SafetyMonitor:
                 q_next[arm] = self._lookahead(arm, q_now[arm], cmd.position_rad)
         scales = {arm: self._ramp(arm, now_s) for arm in commands}
         if q_next:
-            cartesian = {a: q for a, q in q_next.items() if a not in self.joint_space}
+            cartesian = {a: q for a, q in q_next.items() if a not in self.joint_space} if self.joint_space else q_next
             for provider in self.scale_providers:
                 asked = cartesian if getattr(provider, "cartesian_only", False) else q_next
                 if not asked:

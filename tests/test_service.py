@@ -154,8 +154,9 @@ def test_recording_yields_an_intent_with_keyframes_and_a_readable_episode(served
     assert not list(Path(intent["episode"]).parent.glob("*.tmp*"))
 
 
-def test_commands_answer_with_clear_errors_and_malformed_payloads_are_counted(served):
+def test_commands_answer_with_clear_errors_and_malformed_payloads_are_counted(served, caplog):
     node, op = served
+    caplog.set_level("WARNING", logger="controller.service")
     assert _ask(op, {"cmd": "status"})["status"]["mode"] == "idle"
     bad = {
         "unknown command 'fly'": {"cmd": "fly"},
@@ -176,6 +177,8 @@ def test_commands_answer_with_clear_errors_and_malformed_payloads_are_counted(se
     time.sleep(0.3)
     assert node.counters.rejected_poses == 3 and node.counters.rejected_commands == len(bad) + 1
     assert node.status()["counters"]["rejected_poses"] == 3
+    # logged by the status thread (the tick that rejects a pose does no I/O)
+    assert any("pose payload(s) so far" in r.getMessage() for r in caplog.records)
     assert node.loop_error is None and node.mode.value == "idle"  # survived all of it
     pub.undeclare()
 
