@@ -19,6 +19,7 @@ from pydantic import Field, ValidationInfo, field_validator, model_validator
 from drivers import ArmSpec, ConfigError, ConfigModel, GripperSpec, JointLimits, ModelError
 from drivers.description import DESCRIPTIONS, ArmMount, RobotDescription
 from safety import SafetyConfig
+from safety.geometry import build_arm_capsules
 
 from .config_loader import config_error, read_yaml, validate_model
 from .ik import IKConfig
@@ -355,6 +356,7 @@ def load_robot_config(path: str | Path) -> LoadedRobot:
     for arm in config.safety.workspace:
         if arm not in config.arms:
             raise config_error(path, root, ("safety", "workspace", arm), f"no arm {arm!r}; arms are {', '.join(config.arms)}")
+    _check_allowed_contacts(config, description, path, root)
     source = DESCRIPTIONS[config.description_name]
     expected = list(source.joints)
     if list(config.joints) != expected:
@@ -410,6 +412,21 @@ def load_robot_config(path: str | Path) -> LoadedRobot:
         for name, arm in description.arms.items()
     }
     return LoadedRobot(path=path, config=config, description=description, arm_specs=specs, buses=buses)
+
+
+def _check_allowed_contacts(config: RobotConfig, description: RobotDescription, path: Path, root: Any) -> None:
+    """Every name in ``safety.allowed_contacts`` is one of this robot's capsules (or the table)."""
+    if not config.safety.allowed_contacts:
+        return
+    names = [c.name for a, arm in description.arms.items()
+             for c in build_arm_capsules(a, description.pinocchio_arm(a), arm.root_body, 1.0)]  # fmt: skip
+    for k, pair in enumerate(config.safety.allowed_contacts):
+        for i, name in enumerate(pair):
+            if name not in names and name != "table":
+                raise config_error(path, root, ("safety", "allowed_contacts", k, i),
+                                   f"no capsule {name!r}; this robot's are {', '.join(names)} and 'table'")  # fmt: skip
+        if pair[0] == pair[1]:
+            raise config_error(path, root, ("safety", "allowed_contacts", k), f"{pair[0]!r} paired with itself")
 
 
 def _validate_buses(config: RobotConfig, path: Path, root: Any) -> dict[str, ConfigModel | None]:

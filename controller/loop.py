@@ -172,6 +172,8 @@ class ControlLoop:
         self.states: dict[str, JointState] = {}
         self.commands: dict[str, JointCommand] = {}
         self.sources: dict[str, CommandSource] = {}
+        self._source_set_s: dict[str, float] = {}  # loop time each source was handed its arm
+        self._source_heard: dict[str, float] = {}  # stamp of each source's newest command
         self._started = False
         self._late = 0  # deadlines the last tick missed
         self._running = False  # run() is ticking (in some thread)
@@ -248,6 +250,8 @@ class ControlLoop:
             self.channels[arm].anchor(state)
         self.channels[arm].disengage()
         self.sources[arm] = source
+        self._source_set_s[arm] = now
+        self._source_heard.pop(arm, None)
         self.monitor.set_joint_space(arm, True)
 
     def estop(self, reason: str = "emergency stop requested") -> None:
@@ -427,13 +431,26 @@ class ControlLoop:
                 _log.exception("assisted source of arm %r failed", name)
                 command = None
             timeout = self.monitor.config.policy_timeout_s
+            heard = self._source_heard.get(name)  # None: no command yet since the hand-over
             if command is None or now_s - command.stamp_s > timeout:
-                age = math.inf if command is None else now_s - command.stamp_s
-                self.monitor.hold(name, f"assisted source silent for over {timeout * 1e3:.0f} ms: holding", now_s,
-                                  SafetyEventKind.STALE_POLICY, age, timeout)  # fmt: skip
                 f = self.monitor.filters[name]
-                return JointCommand(now_s, f.q_rad.copy(), np.zeros_like(f.q_rad), None)
+                hold = JointCommand(now_s, f.q_rad.copy(), np.zeros_like(f.q_rad), None)
+                if command is None and heard is None and now_s - self._source_set_s[name] <= timeout:
+                    return hold  # the first chunk takes a model call: hold, quietly, up to the timeout
+                if command is not None:
+                    why = f"assisted source's newest command is {(now_s - command.stamp_s) * 1e3:.0f} ms old"
+                    age = now_s - command.stamp_s
+                elif heard is None:
+                    age = now_s - self._source_set_s[name]
+                    why = f"assisted source sent nothing in the {age * 1e3:.0f} ms since it took the arm"
+                else:
+                    age = now_s - heard
+                    why = f"assisted source has no command for now ({age * 1e3:.0f} ms since its last)"
+                self.monitor.hold(name, f"{why} (limit {timeout * 1e3:.0f} ms): holding", now_s,
+                                  SafetyEventKind.STALE_POLICY, age, timeout)  # fmt: skip
+                return hold
             self.monitor.hold(name, None, now_s)
+            self._source_heard[name] = command.stamp_s
             return command
         smoothed = self.channels[name].smoother.state
         return JointCommand(

@@ -71,6 +71,10 @@ class SafetyConfig(ConfigModel):
     table_z_m: float | None = Field(0.0, allow_inf_nan=False)
     """Height of the table plane the arms stand on [m]; capsules below it count as collisions
     (``null``: no table check)."""
+    allowed_contacts: tuple[tuple[str, str], ...] = ()
+    """Capsule pairs that are never checked, each ``[a, b]`` by the names the proximity events
+    print (``vx300s_left/gripper_link``; ``table`` for the table): contact there is part of
+    the work, as in MoveIt's allowed collision matrix. Every other pair keeps its check."""
     capsule_radius_m: float | None = Field(None, gt=0, le=0.2)
     """Radius of the link capsules [m]; default: the robot's own (see safety/geometry.py)."""
     singularity_lower: float | None = Field(None, gt=1)

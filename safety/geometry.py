@@ -250,6 +250,13 @@ class CapsuleModel:
             already touch are dropped; default: zeros clipped into the joint ranges.
         exclude_below_m: "already touch" means a clearance below this [m].
         table_z_m: height of the table plane [m]; ``None``: no table pairs.
+        allowed_contacts: pairs of capsule names (:attr:`capsule_names`; ``"table"`` for the
+            table) that are not checked at all: contact there is part of the work (ALOHA's
+            hand-over brings the two grippers together, its grasps bring a gripper onto the
+            table). MoveIt's allowed collision matrix / the SRDF's ``disable_collisions``.
+
+    Raises:
+        ModelError: an allowed contact names a capsule this robot does not have.
     """
 
     def __init__(
@@ -259,6 +266,7 @@ class CapsuleModel:
         reference_q_by_arm: dict[str, np.ndarray] | None = None,
         exclude_below_m: float = 0.05,
         table_z_m: float | None = 0.0,
+        allowed_contacts: tuple[tuple[str, str], ...] | list[tuple[str, str]] = (),
     ) -> None:
         self.description = description
         self.arm_names = tuple(description.arms)
@@ -275,7 +283,11 @@ class CapsuleModel:
         self._cap_start = np.array([c.point_index for c in self.capsules], dtype=np.int64)
         self._radius = np.array([c.radius_m for c in self.capsules])
         self.reference_q_by_arm = self._reference(reference_q_by_arm)
-        candidates = self._candidate_pairs()
+        allowed = self._allowed(allowed_contacts)
+        pairs = self._candidate_pairs()
+        candidates = [p for p in pairs if frozenset(self.pair_key(p)) not in allowed]
+        #: the pairs :paramref:`allowed_contacts` took out of the check
+        self.allowed_pairs = tuple(p for p in pairs if frozenset(self.pair_key(p)) in allowed)
         self._set_pairs(candidates)
         at_reference = self.clearances(self.reference_q_by_arm)
         keep = [p.kind is PairKind.INTER_ARM or d >= exclude_below_m for p, d in zip(candidates, at_reference)]
@@ -289,6 +301,26 @@ class CapsuleModel:
             q_by_arm = {a: np.clip(np.zeros(p.model.nq), p.model.lowerPositionLimit, p.model.upperPositionLimit)
                         for a, p in self.pin_arms.items()}
         return {a: self._check_q(a, q_by_arm[a]) for a in self.arm_names}
+
+    @property
+    def capsule_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.capsules)
+
+    def pair_key(self, p: CapsulePair) -> tuple[str, str]:
+        return self.capsules[p.i].name, "table" if p.j == PAIR_TABLE else self.capsules[p.j].name
+
+    def _allowed(self, contacts: tuple[tuple[str, str], ...] | list[tuple[str, str]]) -> set[frozenset[str]]:
+        known = {*self.capsule_names, "table"}
+        out = set()
+        for k, (a, b) in enumerate(contacts):
+            for name in (a, b):
+                if name not in known:
+                    raise ModelError(f"allowed_contacts[{k}]: no capsule {name!r}; capsules are "
+                                     f"{', '.join(self.capsule_names)} and 'table'")  # fmt: skip
+            if a == b:
+                raise ModelError(f"allowed_contacts[{k}]: a capsule paired with itself ({a!r})")
+            out.add(frozenset((a, b)))
+        return out
 
     def _candidate_pairs(self) -> list[CapsulePair]:
         pairs = []
@@ -324,8 +356,7 @@ class CapsuleModel:
         return q
 
     def pair_names(self, k: int) -> tuple[str, str]:
-        p = self.pairs[k]
-        return self.capsules[p.i].name, "table" if p.j == PAIR_TABLE else self.capsules[p.j].name
+        return self.pair_key(self.pairs[k])
 
     # -- numba path -----------------------------------------------------------------------
     def stack(self, *q_sets: dict[str, np.ndarray]) -> np.ndarray:
@@ -402,12 +433,14 @@ class ProximityConfig(ConfigModel):
         radius_m: capsule radius per description name (``piper``, ``rm75b``, ``vx300s``) [m],
             overriding :data:`DEFAULT_RADIUS_M`.
         table_z_m: height of the table plane in the world [m]; ``None``: no table check.
+        allowed_contacts: capsule pairs that are not checked (see :class:`CapsuleModel`).
     """
 
     slow_distance_m: float = Field(0.05, gt=0, allow_inf_nan=False)
     stop_distance_m: float = Field(0.01, ge=0, allow_inf_nan=False)
     radius_m: dict[str, float] | None = None
     table_z_m: float | None = Field(0.0, allow_inf_nan=False)
+    allowed_contacts: tuple[tuple[str, str], ...] = ()
 
     @model_validator(mode="after")
     def _check(self) -> ProximityConfig:
@@ -486,7 +519,8 @@ class ProximityMonitor:
         self.radius_m = float(radius)
         self.backend = backend
         self.model = CapsuleModel(
-            description, self.radius_m, home_rad, self.config.slow_distance_m, self.config.table_z_m
+            description, self.radius_m, home_rad, self.config.slow_distance_m, self.config.table_z_m,
+            self.config.allowed_contacts,
         )
         m = self.model
         self.arm_names = m.arm_names

@@ -95,7 +95,7 @@ def build_scale_providers(
                          cartesian_only=not config.singularity_joint_space),
         ProximityScale(ProximityMonitor(
             description, ProximityConfig(slow_distance_m=config.slow_distance_m, stop_distance_m=config.stop_distance_m,
-                                         table_z_m=config.table_z_m),
+                                         table_z_m=config.table_z_m, allowed_contacts=config.allowed_contacts),
             config.capsule_radius_m, home_rad=home_rad)),
     ]  # fmt: skip
     if config.workspace:

@@ -120,6 +120,51 @@ def test_a_late_or_failing_policy_makes_the_arms_hold(robots, service):
         runtime.close()
 
 
+def test_a_policy_gets_the_timeout_for_its_first_chunk_and_no_longer(robots, service):
+    """A model call takes time: the arms hold quietly while the first chunk is computed (up to
+    ``policy_timeout_s``), and a source that stays silent past it is reported as stale, with
+    how long it was silent."""
+    runtime = _runtime(robots, service)
+    try:
+        loop = runtime.loop
+        loop.start()
+        timeout = runtime.monitor.config.policy_timeout_s
+        slow_start = _toward(np.zeros(14))
+        calls = []
+
+        def slow(obs: Observation) -> np.ndarray:
+            calls.append(obs.stamp_s)
+            if len(calls) == 1:  # the first call: lock-step time does not pass while it runs
+                _run(runtime, 0.6 * timeout)
+            return slow_start(obs)
+
+        executor = ChunkExecutor(slow, layout_for(["left", "right"], 6), DT, execute_steps=5)
+        for arm, source in executor.sources().items():
+            loop.set_source(arm, source)
+        for _ in range(20):
+            _run(runtime, DT)
+            executor.wait_idle()
+        assert executor.chunks_planned >= 2
+        assert not [e for e in runtime.monitor.events if e.kind is SafetyEventKind.STALE_POLICY]
+        for arm in ("left", "right"):
+            loop.set_source(arm, None)
+
+        def silent(obs: Observation) -> np.ndarray:
+            raise RuntimeError("never answers")
+
+        executor = ChunkExecutor(silent, layout_for(["left", "right"], 6), DT, execute_steps=5)
+        for arm, source in executor.sources().items():
+            loop.set_source(arm, source)
+        _run(runtime, 0.9 * timeout)
+        assert not [e for e in runtime.monitor.events if e.kind is SafetyEventKind.STALE_POLICY]
+        _run(runtime, 0.2 * timeout + 2 * DT)
+        stale = [e for e in runtime.monitor.events if e.kind is SafetyEventKind.STALE_POLICY]
+        assert {e.arm for e in stale} == {"left", "right"}
+        assert all(timeout < e.value < timeout + 3 * DT and "since it took the arm" in e.detail for e in stale)
+    finally:
+        runtime.close()
+
+
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="execute_steps"):
         ChunkExecutor(lambda o: np.zeros((H, 1)), layout_for(["a"], 1, False), DT, execute_steps=0)

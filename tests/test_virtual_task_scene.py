@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import mujoco
@@ -99,3 +100,54 @@ def test_the_simulated_operator_streams_both_hands_from_the_arms_start(aloha):
     cube = task.object_poses(sim)["box"].xyz_m
     low = streams["right"].position_m[np.argmin(streams["right"].position_m[:, 2])]
     assert np.linalg.norm(low[:2] - cube[:2]) < 0.05 and low[2] < cube[2] + 0.06
+
+
+def test_assisted_tasks_are_judged_by_the_scene_a_replayed_demonstration_succeeds(tmp_path, aloha):
+    """The whole assisted path on the Transfer Cube scene, judged by its physics: the scripted
+    expert's demonstration (a lock-step episode of the same seed) queued as an inline intent and
+    replayed by ``assist.policy: replay`` through the chunk executor, the limit filter, the
+    proximity check (the grippers' allowed contact) and the virtual DYNAMIXEL servos. A replay of
+    its first 1.5 s never reaches the cube: failed when ``max_task_s`` runs out. The whole of it
+    hands the cube over: succeeded by the scene's own check, not by an operator."""
+    path = ROOT / "config" / "aloha-sim.yaml"
+    service, robot = load_service_config(path)
+    seed = service.virtual.seed
+    task = make_task("transfer_cube")
+    sim0, arms0 = make_rig(task, aloha.description, aloha.arm_specs)
+    demo = run_episode(task, EXPERTS["transfer_cube"](), sim0, arms0, np.random.RandomState(seed))
+    assert demo.success
+    service = service.model_copy(update={
+        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
+        "safety_log_dir": str(tmp_path / "safety"),
+        "assist": service.assist.model_copy(update={"policy": "replay", "max_task_s": 25.0}),
+    })  # fmt: skip
+    node = RobotService(service, robot, service_path=path)
+    node.start()
+    try:
+        sim, scene = node.runtime.virtual.sim, node.runtime.virtual.task
+        queue = node.worker.queue
+
+        def intent(steps: int) -> dict:
+            return {"trajectory": demo.action[:steps].tolist(), "times_s": (np.arange(steps) * demo.dt_s).tolist()}
+
+        def run(steps: int) -> tuple:
+            t = queue.add(robot.config.robot, "hand the cube to the left gripper", intent=intent(steps))
+            lifted = 0.0
+            while (current := queue.get(t.id)).state.value not in ("succeeded", "failed", "cancelled"):
+                with sim.lock:
+                    lifted = max(lifted, float(scene.object_poses(sim)["box"].xyz_m[2]))
+                time.sleep(0.05)
+            return current, lifted
+
+        short, lifted = run(75)  # 1.5 s: the right gripper has not reached the cube
+        assert short.state.value == "failed" and short.result["reason"] == "no success within max_task_s = 25 s"
+        assert lifted < 0.03  # the cube (2 cm half-size) stayed on the table
+        full, lifted = run(len(demo.action))
+        assert full.state.value == "succeeded", full.result
+        assert full.result["reason"] == "the task's success check passed" and full.attempts == 1
+        assert lifted > 0.08 and node.runtime.virtual.task_succeeded()  # held up in the left gripper
+        assert node.loop.monitor.book.category.name == "NONE"  # no stop on the way
+        kinds = {e.kind.value for e in node.loop.monitor.events}
+        assert "proximity" in kinds  # the arms did come close: the other pairs kept watching
+    finally:
+        node.stop()

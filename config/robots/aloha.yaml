@@ -38,6 +38,14 @@ safety:
   # gym-aloha's tasks cross the wrist singularity in joint space (Transfer Cube at ~1 s): the
   # singularity band keeps guarding teleop's IK, not the policy's joint targets.
   singularity_joint_space: false
+  # Contact that is the task, not a collision (MoveIt's allowed collision matrix): the hand-over
+  # brings the two grippers within a cube's width of each other (their 4 cm capsules overlap by
+  # ~2 cm), and a grasp brings a gripper down to the table top. Every other pair stays checked:
+  # the wrists, forearms and upper arms against each other and against the table.
+  allowed_contacts:
+    - [vx300s_left/gripper_link, vx300s_right/gripper_link]
+    - [vx300s_left/gripper_link, table]
+    - [vx300s_right/gripper_link, table]
   workspace:
     left:  {min_xyz_m: [-0.60, 0.0, 0.0], max_xyz_m: [0.30, 1.0, 0.70]}
     right: {min_xyz_m: [-0.30, 0.0, 0.0], max_xyz_m: [0.60, 1.0, 0.70]}
