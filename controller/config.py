@@ -87,6 +87,19 @@ class GripperConfig(ConfigModel):
 
     range_m: tuple[float, float]
     velocity_m_s: float = Field(gt=0, allow_inf_nan=False)
+    normalised_m: tuple[float, float] | None = None
+    """The openings [m] that a normalised gripper's 0 (closed) and 1 (open) stand for in
+    recordings and in a policy's state and actions; default: ``range_m``. Set it to the
+    convention of the data a policy was trained on (ALOHA: gym-aloha's)."""
+
+    @field_validator("normalised_m")
+    @classmethod
+    def _span(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None:
+            _finite(value, "normalised_m")
+            if not 0.0 <= value[0] < value[1]:
+                raise ValueError(f"expected [closed, open] with 0 <= closed < open, got {list(value)}")
+        return value
 
     @field_validator("range_m")
     @classmethod
@@ -291,6 +304,11 @@ class AssistConfig(ConfigModel):
     heartbeat_s: float = Field(1.0, gt=0, le=60, allow_inf_nan=False)
     replan_steps: int = Field(10, ge=1)
     max_task_s: float = Field(60.0, gt=0, allow_inf_nan=False)
+    success_hold_s: float = Field(0.5, ge=0, le=60, allow_inf_nan=False)
+    """How long [s] a simulated task's success check must pass without a break before the task
+    is reported succeeded; the policy keeps running meanwhile. A contact-staged check (ALOHA's)
+    first passes mid-hand-over, while the other gripper still holds the cube: stopping there
+    leaves the hand-over half done."""
 
 
 class ServiceConfig(ConfigModel):
@@ -400,7 +418,8 @@ def load_robot_config(path: str | Path) -> LoadedRobot:
         acceleration_max_rad_s2=np.array([j.acceleration_rad_s2 for j in joints]),
         jerk_max_rad_s3=np.array([j.jerk_rad_s3 for j in joints]),
     )
-    gripper = GripperSpec(config.gripper.range_m[0], config.gripper.range_m[1], config.gripper.velocity_m_s)
+    gripper = GripperSpec(config.gripper.range_m[0], config.gripper.range_m[1], config.gripper.velocity_m_s,
+                          config.gripper.normalised_m)
     specs = {
         name: ArmSpec(
             name=name,

@@ -148,7 +148,7 @@ class RecordingLayout:
         for arm, spec in zip(order, specs, strict=True):
             offsets.append(len(names))
             names += [*spec.joint_names, f"{arm}/gripper"]
-        ranges = tuple(None if s.gripper is None else (s.gripper.min_m, s.gripper.max_m) for s in specs)
+        ranges = tuple(None if s.gripper is None else s.gripper.normalised_range_m for s in specs)
         return cls(order, tuple(s.n_joints for s in specs), tuple(names), ranges, tuple(offsets))
 
     @property

@@ -257,7 +257,9 @@ class RobotService:
             remote = RemotePolicy(self._session, cfg.remote_policy, timeout_s=2.0)
             fn = lambda state, intent, times: remote({"state": state, "intent": intent, "intent_times_s": times})  # noqa: E731
         elif cfg.policy == "replay":
-            fn = IntentReplay(horizon=max(50, cfg.replan_steps), execute_steps=cfg.replan_steps)
+            n = [self.robot.arm_specs[a].n_joints for a in self.arms]  # a gripper column after each arm's joints
+            grippers = tuple(int(sum(n[: i + 1])) + i for i in range(len(n)))
+            fn = IntentReplay(horizon=max(50, cfg.replan_steps), execute_steps=cfg.replan_steps, gripper_dims=grippers)
         else:
             path = Path(cfg.policy).expanduser()
             fn = Policy.from_run(path if path.is_absolute() else self.base_dir / path)
@@ -265,7 +267,7 @@ class RobotService:
                 raise ConfigError(self._service_file, "assist.replan_steps",
                                   f"at most the policy's horizon {fn.horizon} ({path}), got {cfg.replan_steps}: "
                                   "a chunk has only H actions to execute")  # fmt: skip
-        ranges = {a: (spec.gripper.min_m, spec.gripper.max_m) for a, spec in self.robot.arm_specs.items()}
+        ranges = {a: spec.gripper.normalised_range_m for a, spec in self.robot.arm_specs.items()}
         policy = AdaptorChunkPolicy(fn, self.arms, ranges)
         return TaskWorker(self, queue, policy, cfg, success_check=self.success_check)
 

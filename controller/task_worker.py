@@ -170,6 +170,7 @@ class TaskWorker:
             for arm, source in executor.sources().items():
                 loop.set_source(arm, source)
             next_beat = time.monotonic() + self.config.heartbeat_s
+            passing_since: float | None = None  # since when the success check has passed unbroken
             while True:
                 if self._stop.is_set():
                     # Not a failure of the task: stop renewing the lease and report nothing, so
@@ -180,9 +181,12 @@ class TaskWorker:
                 if loop.monitor.book.category >= StopCategory.PROTECTIVE_STOP:
                     reason = f"safety stop: {', '.join(loop.monitor.book.faults)}"
                     break
-                if self.success_check is not None and self.success_check():
-                    success, reason = True, "the task's success check passed"
-                    break
+                if self.success_check is not None:
+                    now = time.monotonic()
+                    passing_since = (passing_since or now) if self.success_check() else None
+                    if passing_since is not None and now - passing_since >= self.config.success_hold_s:
+                        success, reason = True, f"the task's success check passed for {self.config.success_hold_s:g} s"
+                        break
                 if self._confirm is not None:
                     success, reason = self._confirm, "confirmed by the operator"
                     break

@@ -93,18 +93,32 @@ class JointLimits:
 
 @dataclass(frozen=True)
 class GripperSpec:
-    """Gripper opening range and speed. ``min_m``/``max_m`` in [m], ``velocity_max_m_s`` in [m/s]."""
+    """Gripper opening range and speed. ``min_m``/``max_m`` in [m], ``velocity_max_m_s`` in [m/s].
+
+    ``normalised_m``: the openings [m] that 0 (closed) and 1 (open) stand for where a gripper
+    is a normalised number (recordings, a policy's state and actions); default ``(min_m,
+    max_m)``. A dataset convention need not be the hardware's range: ALOHA's (gym-aloha, ACT)
+    maps 0..1 onto a span a little wider than the fingers travel.
+    """
 
     min_m: float
     max_m: float
     velocity_max_m_s: float
+    normalised_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not self.min_m <= self.max_m:
             raise ValueError("gripper min_m must not exceed max_m")
+        if self.normalised_m is not None and not self.normalised_m[0] < self.normalised_m[1]:
+            raise ValueError(f"gripper normalised_m must be (closed, open) with closed < open, got {self.normalised_m}")
 
     def clamp(self, opening_m: float) -> float:
         return float(min(max(opening_m, self.min_m), self.max_m))
+
+    @property
+    def normalised_range_m(self) -> tuple[float, float]:
+        """The (closed, open) openings [m] of normalised 0 and 1."""
+        return self.normalised_m if self.normalised_m is not None else (self.min_m, self.max_m)
 
 
 @dataclass(frozen=True)

@@ -34,11 +34,15 @@ class IntentReplay:
         execute_steps: actions the executor runs from each chunk before it asks again.
         max_lead: how far [actions] a chunk may start ahead of the measured arm's progress.
         lookahead: plan samples searched ahead of the last progress point.
+        gripper_dims: indices of the state's gripper columns, left out of the progress
+            measure: a gripper closed on an object stops at the object, never where its
+            command is, so counting it would pin the progress to the sample at which the
+            closing command passed the held opening (the replay would then loop there).
     """
 
     def __init__(self, horizon: int = 50, action_dt_s: float = 0.02, approach_speed_rad_s: float = 0.5,
                  min_approach_s: float = 0.5, execute_steps: int = 10, max_lead: int = 15,
-                 lookahead: int = 25) -> None:  # fmt: skip
+                 lookahead: int = 25, gripper_dims: tuple[int, ...] = ()) -> None:  # fmt: skip
         if min(horizon, execute_steps, max_lead, lookahead) < 1 or action_dt_s <= 0 or approach_speed_rad_s <= 0:
             raise ValueError("horizon, action_dt_s, approach_speed_rad_s, execute_steps, max_lead and lookahead "
                              "must be positive")
@@ -49,6 +53,7 @@ class IntentReplay:
         self.execute_steps = execute_steps
         self.max_lead = max_lead
         self.lookahead = lookahead
+        self.gripper_dims = tuple(gripper_dims)
         self._key: tuple[int, tuple[int, ...], float] | None = None
         self._plan = np.zeros((0, 0))
         self._progress = 0  # plan sample nearest to the measured state
@@ -76,7 +81,10 @@ class IntentReplay:
             self._key, self._plan, self._progress, self._cursor = key, self._make_plan(state, intent, times), 0, -1
         plan = self._plan
         window = plan[self._progress : self._progress + self.lookahead + 1]
-        d = np.abs(window - state).max(axis=1)
+        gap = np.abs(window - state)
+        if self.gripper_dims:
+            gap[:, list(self.gripper_dims)] = 0.0
+        d = gap.max(axis=1)
         # where the arm is: the nearest sample; through a hold (many samples equally near) the
         # arm may be at any of them, so the lead counts from the furthest
         near = self._progress + int(np.argmin(d))

@@ -64,12 +64,17 @@ def test_receding_horizon_drives_both_arms_to_the_policy_target(robots, service)
         executor = ChunkExecutor(_toward(target), layout_for(["left", "right"], 6), DT, execute_steps=5)
         for arm, source in executor.sources().items():
             loop.set_source(arm, source)
-        for _ in range(150):  # 3 s; give the planner thread its turn between ticks (lock-step)
+        # This policy plans from the measured joints, which trail the command by the servos'
+        # tracking lag (a median 0.035 rad at 0.5 rad/s on the waist): each re-plan starts behind the last
+        # command, so the arms get there at about a quarter of the planned speed. 5 s, lock-step;
+        # the planner thread gets its turn between ticks.
+        ticks = 250
+        for _ in range(ticks):
             _run(runtime, DT)
             executor.wait_idle()
         assert loop.states["left"].position_rad[0] == pytest.approx(target[0], abs=0.02)
         assert loop.states["right"].position_rad[0] == pytest.approx(target[7], abs=0.02)
-        assert executor.chunks_planned >= 150 * DT / (5 * DT) * 0.8  # re-planned every 5 actions
+        assert executor.chunks_planned >= ticks * DT / (5 * DT) * 0.8  # re-planned every 5 actions
         assert executor.plan_errors == 0
     finally:
         runtime.close()

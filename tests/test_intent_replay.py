@@ -62,6 +62,37 @@ def test_a_lagging_arm_is_not_left_behind():
     assert not policy.done(state)
 
 
+def _grasp_intent(n: int = 151) -> tuple[np.ndarray, np.ndarray]:
+    """Joint 0 moves all along; the gripper (column 6) closes from 1 to 0 between 1 and 1.5 s."""
+    t = np.linspace(0.0, 3.0, n)
+    traj = np.zeros((n, 14))
+    traj[:, 0] = 0.3 * t
+    traj[:, 6] = np.clip(1.0 - 2.0 * (t - 1.0), 0.0, 1.0)
+    return traj, t
+
+
+def _execute_holding(policy: IntentReplay, state: np.ndarray, intent, times, calls: int, held: float):
+    """A perfect tracker whose gripper stops at ``held`` (it closes on an object)."""
+    for _ in range(calls):
+        for action in policy(state, intent, times)[:10]:
+            state = action.copy()
+            state[6] = max(action[6], held)
+    return state
+
+
+def test_a_gripper_held_open_by_an_object_does_not_stop_the_replay():
+    intent, times = _grasp_intent()
+    # Told which column is the gripper, it follows the joints through the grasp to the end.
+    policy = IntentReplay(horizon=50, action_dt_s=DT, gripper_dims=(6, 13))
+    end = _execute_holding(policy, intent[0].copy(), intent, times, calls=25, held=0.6)
+    assert end[0] == pytest.approx(0.9, abs=1e-6) and end[6] == 0.6
+    # Counting the gripper, every sample after the grasp is 0.6 away (the held gripper), so
+    # the progress measure no longer sees the joints: the replay falls over 1 s behind.
+    pinned = IntentReplay(horizon=50, action_dt_s=DT)
+    stuck = _execute_holding(pinned, intent[0].copy(), intent, times, calls=25, held=0.6)
+    assert stuck[0] < end[0] - 0.3
+
+
 def test_a_new_intent_is_planned_from_where_the_arm_stands():
     intent, times = _intent()
     policy = IntentReplay(horizon=20, action_dt_s=DT)

@@ -242,3 +242,39 @@ def test_a_second_service_with_the_same_name_is_refused_before_it_drives_anythin
     assert f"{path}: name:" in out.stderr and "already runs as 'piper'" in out.stderr, out.stderr + out.stdout
     assert "adaptor serve: piper" not in out.stdout  # it never started serving
     assert node.status()["mode"] == "idle" and node.loop_error is None  # the first one is unaffected
+
+
+def _hold_task(node: RobotService) -> dict:
+    """An inline intent that keeps both arms where they stand for 2 s (14-D: joints, gripper)."""
+    row = []
+    for arm in node.arms:
+        state = node.loop.states[arm]
+        spec = node.robot.arm_specs[arm].gripper
+        closed, open_ = spec.normalised_range_m
+        row += [*state.position_rad.tolist(), (state.gripper_position_m - closed) / (open_ - closed)]
+    return {"trajectory": [row] * 100, "times_s": [0.02 * i for i in range(100)]}
+
+
+def test_a_task_succeeds_only_once_its_success_check_has_held(served):
+    """A simulated task's success check must pass ``assist.success_hold_s`` without a break: a
+    check that flickers (a contact made and lost, a hand-over half done) never finishes a task."""
+    node, _ = served
+    worker = node.worker
+    worker.config = worker.config.model_copy(update={"max_task_s": 2.0, "success_hold_s": 0.5})
+    queue = worker.queue
+
+    def run(check) -> object:  # noqa: ANN001
+        worker.success_check = check
+        task = queue.add(node.name, "hold still", intent=_hold_task(node))
+        end = time.monotonic() + 10.0
+        while (current := queue.get(task.id)).state.value not in ("succeeded", "failed") and time.monotonic() < end:
+            time.sleep(0.05)
+        return current
+
+    flicker = run(lambda: int(time.monotonic() / 0.2) % 2 == 0)  # passes 0.2 s of every 0.4 s
+    assert flicker.state.value == "failed", flicker.result
+    assert flicker.result["reason"] == "no success within max_task_s = 2 s"
+    steady = run(lambda: True)
+    assert steady.state.value == "succeeded", steady.result
+    assert steady.result["reason"] == "the task's success check passed for 0.5 s"
+    assert 0.5 <= steady.result["seconds"] < 2.0

@@ -9,14 +9,18 @@ import mujoco
 import numpy as np
 import pytest
 
+from controller.chunk_executor import Observation
 from controller.config import load_robot_config, load_service_config
+from controller.recorder import RecordingLayout
 from controller.robot import build_runtime
 from controller.service import RobotService
-from drivers import ConfigError
+from controller.task_worker import AdaptorChunkPolicy
+from drivers import ConfigError, JointState
+from safety.scales import ProximityScale
 from sim.aloha_tasks import START_ARM_POSE_RAD, make_task
 from sim.devices import start_virtual_robot
 from sim.operator_expert import expert_hand_streams
-from sim.scripted_experts import EXPERTS, make_rig, run_episode
+from sim.scripted_experts import EXPERTS, gripper_opening_m, make_rig, normalise_gripper, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 3
@@ -119,7 +123,7 @@ def test_assisted_tasks_are_judged_by_the_scene_a_replayed_demonstration_succeed
     service = service.model_copy(update={
         "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
         "safety_log_dir": str(tmp_path / "safety"),
-        "assist": service.assist.model_copy(update={"policy": "replay", "max_task_s": 25.0}),
+        "assist": service.assist.model_copy(update={"policy": "replay", "max_task_s": 15.0}),
     })  # fmt: skip
     node = RobotService(service, robot, service_path=path)
     node.start()
@@ -140,14 +144,44 @@ def test_assisted_tasks_are_judged_by_the_scene_a_replayed_demonstration_succeed
             return current, lifted
 
         short, lifted = run(75)  # 1.5 s: the right gripper has not reached the cube
-        assert short.state.value == "failed" and short.result["reason"] == "no success within max_task_s = 25 s"
+        assert short.state.value == "failed" and short.result["reason"] == "no success within max_task_s = 15 s"
         assert lifted < 0.03  # the cube (2 cm half-size) stayed on the table
         full, lifted = run(len(demo.action))
         assert full.state.value == "succeeded", full.result
-        assert full.result["reason"] == "the task's success check passed" and full.attempts == 1
-        assert lifted > 0.08 and node.runtime.virtual.task_succeeded()  # held up in the left gripper
+        assert full.result["reason"] == "the task's success check passed for 0.5 s" and full.attempts == 1
+        # Held for 0.5 s before it counted, the hand-over is over: the cube is up in the left
+        # gripper alone (the check first passes while the right gripper still holds it too).
+        with sim.lock:
+            z_m = float(scene.object_poses(sim)["box"].xyz_m[2])
+        touching = {g for pair in scene.contact_pairs(sim) if "red_box" in pair for g in pair} - {"red_box"}
+        assert lifted > 0.08 and z_m > 0.08, (lifted, z_m)
+        assert {g.split("/")[0] for g in touching} == {"vx300s_left"}, touching
         assert node.loop.monitor.book.category.name == "NONE"  # no stop on the way
-        kinds = {e.kind.value for e in node.loop.monitor.events}
-        assert "proximity" in kinds  # the arms did come close: the other pairs kept watching
+        # Only the three allowed contacts went unchecked on the way; every other pair was watched.
+        proximity = next(p.monitor for p in node.loop.monitor.scale_providers if isinstance(p, ProximityScale))
+        assert len(proximity.model.allowed_pairs) == 3 and len(proximity.model.pairs) >= 70
     finally:
         node.stop()
+
+
+def test_the_aloha_gripper_is_normalised_the_way_the_policys_data_is(aloha):
+    """The shipped policy learned from lock-step episodes, whose grippers are gym-aloha's
+    normalised finger positions. The service's policy adapter and its recorder must read and
+    write the gripper with that convention (``gripper.normalised_m``), not over the fingers'
+    travel: a closed gripper is 0.065, not 0, in that data."""
+    arms = ["left", "right"]
+    ranges = {a: aloha.arm_specs[a].gripper.normalised_range_m for a in arms}
+    layout = RecordingLayout.from_specs(aloha.arm_specs, arms)
+    spec = aloha.arm_specs["left"].gripper
+    for finger in (0.021, 0.033, 0.057):  # the fingers' travel: closed, between, open
+        opening = 2.0 * finger
+        states = {a: JointState(0.0, np.zeros(6), np.zeros(6), gripper_position_m=opening) for a in arms}
+        seen = []
+        adapter = AdaptorChunkPolicy(lambda s, i, t: seen.append(s) or np.tile(s, (3, 1)), arms, ranges)
+        chunk = adapter(Observation(0.0, states, {}))
+        assert seen[0][6] == pytest.approx(normalise_gripper(finger)) == pytest.approx(seen[0][13])
+        assert layout.normalised_gripper(0, opening) == pytest.approx(normalise_gripper(finger))
+        assert chunk[0, 6] == pytest.approx(gripper_opening_m(normalise_gripper(finger)))  # and back to metres
+    assert normalise_gripper(0.021) == pytest.approx(0.0647, abs=1e-4)
+    # Commanding normalised 0 asks for less than the fingers can close: the monitor clamps it.
+    assert spec.clamp(gripper_opening_m(0.0)) == spec.min_m == 0.042

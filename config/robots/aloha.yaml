@@ -2,6 +2,12 @@
 # asset's (the right arm is yawed by 3.1416 rad) and cannot be changed here.
 # Joint envelope: the asset's ranges; speeds from the servos' no-load speeds
 # (XM540-W270 ~3.2 rad/s on shoulder/elbow, XM430-W350 ~4.8 rad/s on the wrist).
+# Acceleration and jerk: ALOHA runs its puppet arms with the servos' profile off (profile
+# velocity and acceleration 0 in its puppet mode configs), so they follow as fast as their torque
+# allows. The limits here are the monitor's envelope around that: gym-aloha's scripted motions
+# reach ~50 rad/s^2 at their waypoint corners (p99 7 rad/s^2); at 8 rad/s^2 and 80 rad/s^3 the
+# filter's lag cost the shipped policy half its lock-step Transfer Cube successes (2/4 against
+# 4/4 at these values, seeds 100000-100003, hand-over at step 40).
 robot: aloha
 description: vx300s
 control_rate_hz: 50         # ALOHA/ACT record and replay at DT = 0.02 s
@@ -20,14 +26,18 @@ arms:
     driver: viperx
     bus: {port: /dev/ttyDXL_puppet_right}
 joints:
-  waist:        {position_rad: [-3.14158, 3.14158], velocity_rad_s: 3.0, acceleration_rad_s2: 8.0, jerk_rad_s3: 80.0}
-  shoulder:     {position_rad: [-1.85005, 1.25664], velocity_rad_s: 3.0, acceleration_rad_s2: 8.0, jerk_rad_s3: 80.0}
-  elbow:        {position_rad: [-1.76278, 1.6057], velocity_rad_s: 3.0, acceleration_rad_s2: 8.0, jerk_rad_s3: 80.0}
-  forearm_roll: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 10.0, jerk_rad_s3: 100.0}
-  wrist_angle:  {position_rad: [-1.8675, 2.23402], velocity_rad_s: 4.5, acceleration_rad_s2: 10.0, jerk_rad_s3: 100.0}
-  wrist_rotate: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 10.0, jerk_rad_s3: 100.0}
+  waist:        {position_rad: [-3.14158, 3.14158], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  shoulder:     {position_rad: [-1.85005, 1.25664], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  elbow:        {position_rad: [-1.76278, 1.6057], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  forearm_roll: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  wrist_angle:  {position_rad: [-1.8675, 2.23402], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  wrist_rotate: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
 gripper:
   range_m: [0.042, 0.114]   # finger slides 0.021..0.057 m each
+  # A normalised gripper (recordings, the policy's state and actions) in ALOHA's convention, which
+  # the shipped policy was trained on: gym-aloha's PUPPET_GRIPPER_POSITION_CLOSE/OPEN (finger
+  # 0.01844 / 0.05800 m), i.e. 0 and 1 lie a little beyond the fingers' travel.
+  normalised_m: [0.03688, 0.116]
   velocity_m_s: 0.1
 # gym-aloha's START_ARM_POSE with the wrist bent 0.3 rad further (-0.6 instead of -0.3): the wrist
 # singularity (wrist_angle = 0, forearm roll and wrist rotate aligned) stays out of a 10 cm teleop square.
@@ -47,8 +57,10 @@ safety:
     - [vx300s_left/gripper_link, table]
     - [vx300s_right/gripper_link, table]
   workspace:
-    left:  {min_xyz_m: [-0.60, 0.0, 0.0], max_xyz_m: [0.30, 1.0, 0.70]}
-    right: {min_xyz_m: [-0.30, 0.0, 0.0], max_xyz_m: [0.60, 1.0, 0.70]}
+    # The floor is 2 cm under the table top: gym-aloha's grasps put the TCP (between the finger
+    # pads) ~1 cm into it, so the fingertips press on the table as they close on the cube.
+    left:  {min_xyz_m: [-0.60, 0.0, -0.02], max_xyz_m: [0.30, 1.0, 0.70]}
+    right: {min_xyz_m: [-0.30, 0.0, -0.02], max_xyz_m: [0.60, 1.0, 0.70]}
 ik:
   max_iterations: 1
   position_margin_rad: 0.02
