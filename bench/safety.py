@@ -73,9 +73,17 @@ REST_RAD_S = 0.01  # "zero velocity" of the simulated joint
 WATCH_S = 1.5  # how long after the e-stop the physics is watched
 
 
-def _runtime(robot: str) -> RobotRuntime:
+def _runtime(robot: str, workspace: bool = True) -> RobotRuntime:
+    """The robot's service runtime in lock-step; ``workspace=False`` drops its TCP boxes (the
+    e-stop run swings J1 at full speed, which carries the TCP out of its box: the box would
+    slow it first, and the stop measured would not be one from full speed)."""
     service, _ = load_service_config(ROOT / "config" / "service.yaml")
-    return build_runtime(service, load_robot_config(ROOT / "config" / "robots" / f"{robot}.yaml"), realtime=False)
+    loaded = load_robot_config(ROOT / "config" / "robots" / f"{robot}.yaml")
+    if not workspace:
+        safety = loaded.config.safety.model_copy(update={"workspace": {}})
+        loaded = type(loaded)(loaded.path, loaded.config.model_copy(update={"safety": safety}), loaded.description,
+                              loaded.arm_specs, loaded.buses)  # fmt: skip
+    return build_runtime(service, loaded, realtime=False)
 
 
 def _operators(runtime: RobotRuntime, start_s: float, seconds: float) -> dict[str, SimulatedOperator]:
@@ -195,7 +203,7 @@ class _FixedTarget:
 
 
 def estop_reaction(robot: str, arm: str = "left", joint: int = 0) -> dict[str, float]:
-    runtime = _runtime(robot)
+    runtime = _runtime(robot, workspace=False)
     loop, monitor, sim = runtime.loop, runtime.monitor, runtime.sim
     spec = runtime.robot.arm_specs[arm]
     lim = spec.limits
