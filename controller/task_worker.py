@@ -88,6 +88,10 @@ class TaskOutcome:
     chunks: int
 
 
+class _NothingToDo(Exception):
+    """The task's outcome is known before it runs (its success check already passes)."""
+
+
 class TaskWorker:
     """Claims and runs this robot's tasks (see the module docstring).
 
@@ -161,6 +165,11 @@ class TaskWorker:
         success, reason, report = False, "", True
         try:
             self.queue.start(task.id, self.owner)
+            if self.success_check is not None and self.success_check():
+                # A scene left as the last task ended it (scenes are not reset between tasks):
+                # reporting a success would credit the policy with what it never did.
+                raise _NothingToDo("the task's success check passed before the policy moved: the scene needs "
+                                   "a reset (nothing was run)")  # fmt: skip
             intent = self._intent(task)
             self.policy.intent, self.policy.intent_times_s = intent
             arms = self.policy.arms
@@ -205,6 +214,8 @@ class TaskWorker:
                 time.sleep(0.02)
         except LeaseLost as err:
             reason, report = f"the lease was lost: {err}", False
+        except _NothingToDo as err:
+            reason = str(err)
         except (AdaptorError, EngagementRefused, ValueError, KeyError, RuntimeError) as err:
             reason = f"{type(err).__name__}: {err}"
         finally:

@@ -257,7 +257,8 @@ def _hold_task(node: RobotService) -> dict:
 
 def test_a_task_succeeds_only_once_its_success_check_has_held(served):
     """A simulated task's success check must pass ``assist.success_hold_s`` without a break: a
-    check that flickers (a contact made and lost, a hand-over half done) never finishes a task."""
+    check that flickers (a contact made and lost, a hand-over half done) never finishes a task,
+    and one that passes before the task has run is no success at all."""
     node, _ = served
     worker = node.worker
     worker.config = worker.config.model_copy(update={"max_task_s": 2.0, "success_hold_s": 0.5})
@@ -274,7 +275,15 @@ def test_a_task_succeeds_only_once_its_success_check_has_held(served):
     flicker = run(lambda: int(time.monotonic() / 0.2) % 2 == 0)  # passes 0.2 s of every 0.4 s
     assert flicker.state.value == "failed", flicker.result
     assert flicker.result["reason"] == "no success within max_task_s = 2 s"
-    steady = run(lambda: True)
+    calls = []
+    steady = run(lambda: bool(calls.append(1)) or len(calls) > 1)  # passes from its second call on
     assert steady.state.value == "succeeded", steady.result
     assert steady.result["reason"] == "the task's success check passed for 0.5 s"
     assert 0.5 <= steady.result["seconds"] < 2.0
+    # A scene that already passes when the task starts (scenes are not reset between tasks) is
+    # not a success of the policy: the task fails at once and says why; the arms never move.
+    before = {arm: node.loop.states[arm].position_rad.copy() for arm in node.arms}
+    done = run(lambda: True)
+    assert done.state.value == "failed" and done.result["chunks"] == 0
+    assert done.result["reason"].startswith("the task's success check passed before the policy moved")
+    assert all(np.allclose(node.loop.states[a].position_rad, before[a], atol=1e-3) for a in node.arms)
