@@ -178,7 +178,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
             print("adaptor train: --lora-rank fine-tunes a pretrained model; give it --init-from", file=sys.stderr)
             return 2
         lora = LoraSettings(rank=args.lora_rank, alpha=2.0 * args.lora_rank)
-    out = train(episodes, args.out, config=config, resume=args.resume, init_from=args.init_from, lora=lora)
+    from policies.dataset import DatasetConfig
+
+    dataset = DatasetConfig(settle_probability=args.settle_prob)
+    out = train(episodes, args.out, dataset_config=dataset, config=config, resume=args.resume,
+                init_from=args.init_from, lora=lora)  # fmt: skip
     print(f"adaptor train: {len(episodes)} episodes -> {out} (checkpoint.safetensors, loss.csv, loss.png)")
     return 0
 
@@ -200,7 +204,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     robot = load_robot_config(default_config_path().parent / "robots" / "aloha.yaml")
     policy = Policy.from_run(args.policy)
     cfg = EvalConfig(episodes=args.episodes, seed=args.seed, handover_step=args.handover_step,
-                     replan_steps=args.replan_steps, operator=getattr(OperatorProficiency, args.operator)())
+                     handover_pause_steps=args.handover_pause, replan_steps=args.replan_steps,
+                     operator=getattr(OperatorProficiency, args.operator)())  # fmt: skip
 
     def report(ep) -> None:  # type: ignore[no-untyped-def]
         print(f"  seed {ep.seed}: {'success' if ep.success else 'failure'} (max reward {ep.max_reward})", flush=True)
@@ -313,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--save-dtype", choices=["float32", "float16"], default="float32",
                     help="how checkpoint.safetensors stores the weights (float16: half the size)")
+    tr.add_argument("--settle-prob", type=float, default=0.0,
+                    help="share of samples whose state is the arms at rest on the previous action "
+                         "(a hand-over through the service pauses first; DatasetConfig.settle_probability)")
     tr.add_argument("--init-from", help="start from a pretrained checkpoint (local file or run folder)")
     tr.add_argument("--lora-rank", type=int, default=0,
                     help="fine-tune --init-from with LoRA of this rank on the context encoder and Action Expert "
@@ -326,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=100_000, help="first seed (held out from collection's 0, 1, ...)")
     ev.add_argument("--handover-step", type=int, default=100, help="50 Hz ticks the operator drives first")
+    ev.add_argument("--handover-pause", type=int, default=0,
+                    help="50 Hz ticks the arms hold the operator's last command before the policy's first chunk "
+                         "(the service's hand-over: the task is claimed, the first chunk inferred)")
     ev.add_argument("--replan-steps", type=int, default=10, help="actions executed per chunk")
     ev.add_argument("--operator", choices=["expert", "novice", "perfect"], default="expert")
     ev.add_argument("--out", help="result JSON (default: bench/results/eval_<task>.json)")

@@ -6,8 +6,10 @@ delay, tremor, drift and overshoot) tele-operates both arms from the start; at
 ``handover_step`` the operator lets go, and what the robot executed so far becomes the intent.
 From then on the policy drives: every ``replan_steps`` ticks it is given the measured ALOHA
 ``qpos`` and the intent and returns an action chunk, whose first ``replan_steps`` actions are
-executed (receding horizon). An episode succeeds when the task reward reaches its maximum at
-any tick (ACT's criterion).
+executed (receding horizon). With ``handover_pause_steps`` the arms first hold the operator's
+last command for that many ticks, as they do through the service while the task is claimed and
+the first chunk inferred. An episode succeeds when the task reward reaches its maximum at any
+tick (ACT's criterion).
 
 Seeds start at ``seed`` (default 100,000: far from collection's 0, 1, 2, ...), and each draws
 the object poses with gym-aloha's ``RandomState(seed)`` sampler, so evaluation episodes are
@@ -44,6 +46,10 @@ class EvalConfig(ConfigModel):
     """First seed; episode ``i`` uses ``seed + i``."""
     handover_step: int = Field(100, ge=1)
     """Ticks (at 50 Hz) the operator drives before the policy takes over."""
+    handover_pause_steps: int = Field(0, ge=0)
+    """Ticks the arms hold the operator's last command before the policy's first chunk. A
+    hand-over through the service has such a pause (the task is claimed, the first chunk
+    inferred) and the arms come to rest in it; 0 is the lock-step hand-over of ACT's setting."""
     replan_steps: int = Field(10, ge=1)
     """Actions of each chunk executed before the next chunk is asked for."""
     operator: OperatorProficiency = OperatorProficiency.expert()
@@ -80,6 +86,7 @@ class EvalResult:
         return {
             "task": self.task, "episodes": len(self.episodes), "success_rate": self.success_rate,
             "handover_step": self.config.handover_step, "handover_s": self.config.handover_step * DT_S,
+            "handover_pause_steps": self.config.handover_pause_steps,
             "replan_steps": self.config.replan_steps, "first_seed": self.config.seed,
             "chunk_ms_p50": float(np.percentile(ms, 50)), "chunk_ms_p99": float(np.percentile(ms, 99)),
             "seconds": self.seconds,
@@ -100,6 +107,8 @@ class _HandOver:
         cfg = self.config
         if step < cfg.handover_step:
             return None  # the operator drives
+        if step < cfg.handover_step + cfg.handover_pause_steps:
+            return np.array(executed[cfg.handover_step - 1])  # the arms hold the operator's last command
         k = step - self.chunk_start
         if self.chunk is None or k >= min(cfg.replan_steps, len(self.chunk)):
             intent = np.array(executed[: cfg.handover_step])  # what the operator commanded
@@ -151,7 +160,8 @@ def format_result(result: EvalResult) -> str:
     ok = sum(e.success for e in result.episodes)
     lines = [
         f"Assisted execution: {result.task}, {len(result.episodes)} episode(s), seeds {cfg.seed}..{cfg.seed + len(result.episodes) - 1}",
-        f"  operator drives the first {cfg.handover_step * DT_S:.1f} s, then the policy (re-plans every {cfg.replan_steps} ticks)",
+        f"  operator drives the first {cfg.handover_step * DT_S:.1f} s, the arms hold for {cfg.handover_pause_steps * DT_S:.2f} s, "
+        f"then the policy (re-plans every {cfg.replan_steps} ticks)",
         f"  succeeded        {ok}/{len(result.episodes)}  (success_rate {result.success_rate:.2f})",
         f"  chunk latency    {s['chunk_ms_p50']:.1f} ms p50, {s['chunk_ms_p99']:.1f} ms p99 ({len(result.chunk_times_s)} chunks)",
         f"  wall time        {result.seconds:.1f} s (lock-step simulation)",

@@ -43,6 +43,13 @@ class DatasetConfig(ConfigModel):
     perturbation: PerturbationConfig = PerturbationConfig(dimension_types=BIMANUAL_JOINT_TYPES)
     truncation: TruncationConfig = TruncationConfig()
     tokens: IntentTokenConfig = IntentTokenConfig()
+    settle_probability: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False)
+    """Chance that a sample's state is replaced by where the arms settle when they hold the
+    previous action (joints at it; a gripper at the larger of measured and commanded: it
+    reaches an opening command, but an object may stop a closing one). A lock-step episode's state trails its commands by the servos' lag, but
+    a hand-over through the service pauses first (the task is claimed, the first chunk
+    inferred) and the arms come to rest on the operator's last command: without such samples
+    the policy sees a state it never trained on. 0: off (the shipped policy's first run)."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +119,8 @@ class IntentDataset(torch.utils.data.Dataset):
         self.truncation = TemporalTruncation(self.config.truncation)
         self.tokenizer = IntentTokenizer(self.config.tokens, self.episodes[0].action.shape[1])
         self._index = [(e, t) for e, ep in enumerate(self.episodes) for t in range(ep.n_steps)]
+        self._gripper_dims = np.zeros(self.episodes[0].qpos.shape[1], dtype=bool)
+        self._gripper_dims[self.config.keyframes.gripper_dims()] = True
 
     @property
     def intent_dim(self) -> int:
@@ -136,8 +145,14 @@ class IntentDataset(torch.utils.data.Dataset):
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], h - valid, axis=0)])
         mask = np.zeros(h, dtype=bool)
         mask[:valid] = True
+        state = ep.qpos[t]
+        if self.config.settle_probability > 0.0 and t > 0 and rng.random() < self.config.settle_probability:
+            # at rest on the last command; a gripper reaches an opening command, but a closing one
+            # may be stopped by what it holds, so it keeps the larger of measured and commanded
+            settled = ep.action[t - 1]
+            state = np.where(self._gripper_dims, np.maximum(state, settled), settled)
         return {
-            "state": torch.as_tensor(self.normalizer.state(ep.qpos[t]), dtype=torch.float32),
+            "state": torch.as_tensor(self.normalizer.state(state), dtype=torch.float32),
             "actions": torch.as_tensor(self.normalizer.action(chunk), dtype=torch.float32),
             "action_mask": torch.as_tensor(mask),
             "intent": torch.as_tensor(np.array(tokens.values), dtype=torch.float32),

@@ -98,6 +98,23 @@ def test_evaluation_scores_a_policy_that_finishes_the_task_and_one_that_does_not
     assert summary["success_rate"] == 0.0 and summary["episodes"] == 1 and summary["handover_s"] == 2.0
 
 
+def test_a_handover_pause_holds_the_arms_on_the_operators_last_command(aloha):
+    """``handover_pause_steps``: the service's hand-over, where the arms come to rest on the
+    operator's last command before the policy's first chunk, which then sees them settled."""
+    seen = {}
+    for pause in (0, 25):
+        policy = _Replay(np.zeros((400, 14)), 0, 10)
+        cfg = EvalConfig(episodes=1, seed=SEED, handover_step=100, handover_pause_steps=pause, replan_steps=10)
+        result = evaluate(policy, TASK, aloha.description, aloha.arm_specs, cfg)
+        assert result.episodes[0].chunk_calls == len(policy.calls) == int(np.ceil((300 - pause) / 10))
+        state, intent, _ = policy.calls[0]
+        assert intent.shape == (100, 14)  # the operator's part only, not the held commands
+        joints = [*range(6), *range(7, 13)]
+        seen[pause] = np.abs(state[joints] - intent[-1][joints]).max()  # arm vs the last command
+    assert seen[25] < 0.01 < seen[0]  # at rest on it after 0.5 s; trailing it without a pause
+    assert result.summary()["handover_pause_steps"] == 25
+
+
 def test_a_handover_past_the_episode_end_is_refused(aloha):
     with pytest.raises(ValueError, match="handover_step"):
         evaluate(lambda *a: None, TASK, aloha.description, aloha.arm_specs, EvalConfig(handover_step=400))

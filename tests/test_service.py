@@ -272,7 +272,13 @@ def test_a_task_succeeds_only_once_its_success_check_has_held(served):
             time.sleep(0.05)
         return current
 
-    flicker = run(lambda: int(time.monotonic() / 0.2) % 2 == 0)  # passes 0.2 s of every 0.4 s
+    asked = []
+
+    def flickering() -> bool:  # not at the task's start; then passes 0.2 s of every 0.4 s
+        asked.append(1)
+        return len(asked) > 1 and int(time.monotonic() / 0.2) % 2 == 0
+
+    flicker = run(flickering)
     assert flicker.state.value == "failed", flicker.result
     assert flicker.result["reason"] == "no success within max_task_s = 2 s"
     calls = []

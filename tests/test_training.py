@@ -49,6 +49,31 @@ def test_samples_have_the_model_shapes_and_are_reproducible():
     assert not torch.equal(ds[17]["intent"], s["intent"])  # a new epoch, new perturbations
 
 
+def test_settled_samples_see_the_arms_at_rest_on_the_last_command():
+    """``settle_probability``: the state a hand-over through the service leaves (the arms held
+    the operator's last command through the pause); off, the measured."""
+    # servos that trail their commands by 3 steps (the synthetic episodes' trail only one)
+    episodes = [Episode(qpos=e.qpos, qvel=e.qvel, action=np.roll(e.qpos, -3, axis=0), task=e.task, seed=e.seed,
+                        success=True, dt_s=e.dt_s) for e in _episodes()]  # fmt: skip
+    for i in (3, 17, 28, 40, 70):  # 28: the grippers opening (commanded 1, measured 0)
+        e, t = IntentDataset(episodes, _config())._index[i]
+        ep = episodes[e]
+        settled = IntentDataset(episodes, _config().model_copy(update={"settle_probability": 1.0}), seed=3)
+        norm = settled.normalizer
+        expected = ep.action[t - 1].copy()  # a gripper: the larger of measured and commanded
+        expected[[6, 13]] = np.maximum(ep.qpos[t, [6, 13]], ep.action[t - 1, [6, 13]])
+        torch.testing.assert_close(settled[i]["state"], torch.as_tensor(norm.state(expected), dtype=torch.float32))
+        measured = IntentDataset(episodes, _config(), seed=3)[i]["state"]
+        torch.testing.assert_close(measured, torch.as_tensor(norm.state(ep.qpos[t]), dtype=torch.float32))
+        assert not torch.allclose(measured, settled[i]["state"])
+        if t == 28:  # opening: the settled gripper is open, not the measured closed one
+            assert expected[6] == expected[13] == 1.0 and ep.qpos[t, 6] == 0.0
+    half = IntentDataset(episodes, _config().model_copy(update={"settle_probability": 0.5}), seed=3)
+    moved = sum(not torch.equal(half[i]["state"], IntentDataset(episodes, _config(), seed=3)[i]["state"])
+                for i in range(1, 120))  # fmt: skip
+    assert 35 < moved < 85  # about half of the samples
+
+
 def test_loss_decreases_and_a_run_resumes(tmp_path):
     eps = _episodes()
     cfg = TrainConfig(steps=60, batch_size=16, log_every=10, checkpoint_every=30, warmup_steps=5, learning_rate=3e-3)
