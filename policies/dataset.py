@@ -46,10 +46,11 @@ class DatasetConfig(ConfigModel):
     settle_probability: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False)
     """Chance that a sample's state is replaced by where the arms settle when they hold the
     previous action (joints at it; a gripper at the larger of measured and commanded: it
-    reaches an opening command, but an object may stop a closing one). A lock-step episode's state trails its commands by the servos' lag, but
-    a hand-over through the service pauses first (the task is claimed, the first chunk
-    inferred) and the arms come to rest on the operator's last command: without such samples
-    the policy sees a state it never trained on. 0: off (the shipped policy's first run)."""
+    reaches an opening command, but an object may stop a closing one). A lock-step episode's
+    state trails its commands by the servos' lag, but a hand-over through the service pauses
+    first (the task is claimed, the first chunk inferred) and the arms come to rest on the
+    operator's last command: without such samples the policy sees a state it never trained
+    on. 0: off (the shipped policy's first run; its fine-tune used 0.5)."""
 
 
 @dataclass(frozen=True)
