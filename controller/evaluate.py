@@ -160,8 +160,9 @@ def format_result(result: EvalResult) -> str:
     ok = sum(e.success for e in result.episodes)
     lines = [
         f"Assisted execution: {result.task}, {len(result.episodes)} episode(s), seeds {cfg.seed}..{cfg.seed + len(result.episodes) - 1}",
-        f"  operator drives the first {cfg.handover_step * DT_S:.1f} s, the arms hold for {cfg.handover_pause_steps * DT_S:.2f} s, "
-        f"then the policy (re-plans every {cfg.replan_steps} ticks)",
+        f"  operator drives the first {cfg.handover_step * DT_S:.1f} s, "
+        + (f"the arms hold for {cfg.handover_pause_steps * DT_S:.2f} s, " if cfg.handover_pause_steps else "")
+        + f"then the policy (re-plans every {cfg.replan_steps} ticks)",
         f"  succeeded        {ok}/{len(result.episodes)}  (success_rate {result.success_rate:.2f})",
         f"  chunk latency    {s['chunk_ms_p50']:.1f} ms p50, {s['chunk_ms_p99']:.1f} ms p99 ({len(result.chunk_times_s)} chunks)",
         f"  wall time        {result.seconds:.1f} s (lock-step simulation)",
