@@ -19,7 +19,7 @@ from pydantic import Field, ValidationInfo, field_validator, model_validator
 from drivers import ArmSpec, ConfigError, ConfigModel, GripperSpec, JointLimits, ModelError
 from drivers.description import DESCRIPTIONS, ArmMount, RobotDescription
 from safety import SafetyConfig
-from safety.geometry import build_arm_capsules
+from safety.geometry import AllowedContactError, build_arm_capsules, check_allowed_contacts
 
 from .config_loader import config_error, read_yaml, validate_model
 from .ik import IKConfig
@@ -437,15 +437,13 @@ def _check_allowed_contacts(config: RobotConfig, description: RobotDescription, 
     """Every name in ``safety.allowed_contacts`` is one of this robot's capsules (or the table)."""
     if not config.safety.allowed_contacts:
         return
-    names = [c.name for a, arm in description.arms.items()
-             for c in build_arm_capsules(a, description.pinocchio_arm(a), arm.root_body, 1.0)]  # fmt: skip
-    for k, pair in enumerate(config.safety.allowed_contacts):
-        for i, name in enumerate(pair):
-            if name not in names and name != "table":
-                raise config_error(path, root, ("safety", "allowed_contacts", k, i),
-                                   f"no capsule {name!r}; this robot's are {', '.join(names)} and 'table'")  # fmt: skip
-        if pair[0] == pair[1]:
-            raise config_error(path, root, ("safety", "allowed_contacts", k), f"{pair[0]!r} paired with itself")
+    names = tuple(c.name for a, arm in description.arms.items()
+                  for c in build_arm_capsules(a, description.pinocchio_arm(a), arm.root_body, 1.0))  # fmt: skip
+    try:
+        check_allowed_contacts(names, config.safety.allowed_contacts)
+    except AllowedContactError as err:
+        key = ("safety", "allowed_contacts", err.index) + (() if err.name_index is None else (err.name_index,))
+        raise config_error(path, root, key, err.reason) from None
 
 
 def _validate_buses(config: RobotConfig, path: Path, root: Any) -> dict[str, ConfigModel | None]:

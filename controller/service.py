@@ -49,6 +49,7 @@ from policies.intent_replay import IntentReplay
 from policies.policy import Policy
 from policies.server import RemotePolicy
 
+from .chunk_executor import layout_for
 from .config import LoadedRobot, ServiceConfig
 from .fleet import RemoteTaskQueue
 from .intent_store import IntentStore
@@ -257,8 +258,8 @@ class RobotService:
             remote = RemotePolicy(self._session, cfg.remote_policy, timeout_s=2.0)
             fn = lambda state, intent, times: remote({"state": state, "intent": intent, "intent_times_s": times})  # noqa: E731
         elif cfg.policy == "replay":
-            n = [self.robot.arm_specs[a].n_joints for a in self.arms]  # a gripper column after each arm's joints
-            grippers = tuple(int(sum(n[: i + 1])) + i for i in range(len(n)))
+            layout = layout_for(self.arms, self.robot.arm_specs[self.arms[0]].n_joints)  # the worker's layout
+            grippers = tuple(s.gripper for s in layout.values() if s.gripper is not None)
             fn = IntentReplay(horizon=max(50, cfg.replan_steps), execute_steps=cfg.replan_steps, gripper_dims=grippers)
         else:
             path = Path(cfg.policy).expanduser()

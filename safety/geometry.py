@@ -77,12 +77,14 @@ from drivers.description import DESCRIPTIONS, PinocchioArm, RobotDescription
 from .geometry_kernels import PAIR_TABLE, closest_approach, condition_number, evaluate_clearances, segment_distance
 
 __all__ = [
+    "AllowedContactError",
     "DEFAULT_RADIUS_M",
     "DEFAULT_SINGULARITY_THRESHOLDS",
     "LinkCapsule",
     "PairKind",
     "CapsulePair",
     "CapsuleModel",
+    "check_allowed_contacts",
     "ProximityConfig",
     "ProximityReport",
     "ProximityMonitor",
@@ -240,6 +242,41 @@ class _Chains:
         self.transforms = np.zeros((self.n_max + 1, 4, 4))
 
 
+class AllowedContactError(ModelError):
+    """An allowed contact that names no capsule of the robot, or pairs one with itself.
+
+    ``index``: the pair's place in the list; ``name_index``: the bad name's place in the pair
+    (``None`` when the pair as a whole is wrong); ``reason``: what is wrong, without the place.
+    """
+
+    def __init__(self, index: int, name_index: int | None, reason: str) -> None:
+        where = f"allowed_contacts[{index}]" + ("" if name_index is None else f"[{name_index}]")
+        super().__init__(f"{where}: {reason}")
+        self.index, self.name_index, self.reason = index, name_index, reason
+
+
+def check_allowed_contacts(
+    capsule_names: tuple[str, ...], contacts: tuple[tuple[str, str], ...] | list[tuple[str, str]]
+) -> set[frozenset[str]]:
+    """The allowed contacts as unordered name pairs, each name one of ``capsule_names`` or
+    ``"table"``.
+
+    Raises:
+        AllowedContactError: a name that is no capsule, or a capsule paired with itself.
+    """
+    known = {*capsule_names, "table"}
+    out = set()
+    for k, (a, b) in enumerate(contacts):
+        for i, name in enumerate((a, b)):
+            if name not in known:
+                raise AllowedContactError(k, i, f"no capsule {name!r}; this robot's are {', '.join(capsule_names)} "
+                                                "and 'table'")  # fmt: skip
+        if a == b:
+            raise AllowedContactError(k, None, f"{a!r} paired with itself")
+        out.add(frozenset((a, b)))
+    return out
+
+
 class CapsuleModel:
     """Both arms' capsules, the checked pairs, and the two ways of computing their clearances.
 
@@ -256,7 +293,7 @@ class CapsuleModel:
             table). MoveIt's allowed collision matrix / the SRDF's ``disable_collisions``.
 
     Raises:
-        ModelError: an allowed contact names a capsule this robot does not have.
+        AllowedContactError: an allowed contact names a capsule this robot does not have.
     """
 
     def __init__(
@@ -310,17 +347,7 @@ class CapsuleModel:
         return self.capsules[p.i].name, "table" if p.j == PAIR_TABLE else self.capsules[p.j].name
 
     def _allowed(self, contacts: tuple[tuple[str, str], ...] | list[tuple[str, str]]) -> set[frozenset[str]]:
-        known = {*self.capsule_names, "table"}
-        out = set()
-        for k, (a, b) in enumerate(contacts):
-            for name in (a, b):
-                if name not in known:
-                    raise ModelError(f"allowed_contacts[{k}]: no capsule {name!r}; capsules are "
-                                     f"{', '.join(self.capsule_names)} and 'table'")  # fmt: skip
-            if a == b:
-                raise ModelError(f"allowed_contacts[{k}]: a capsule paired with itself ({a!r})")
-            out.add(frozenset((a, b)))
-        return out
+        return check_allowed_contacts(self.capsule_names, contacts)
 
     def _candidate_pairs(self) -> list[CapsulePair]:
         pairs = []

@@ -65,7 +65,7 @@ def test_the_hand_over_halts_unless_the_gripper_pair_is_allowed(robots, handover
 
 
 def test_an_unknown_capsule_is_a_config_error_naming_the_file_and_key(tmp_path, robots):
-    with pytest.raises(ModelError, match=r"allowed_contacts\[0\]: no capsule 'gripper'.*vx300s_left/gripper_link"):
+    with pytest.raises(ModelError, match=r"allowed_contacts\[0\]\[0\]: no capsule 'gripper'.*vx300s_left/gripper_link"):
         ProximityMonitor(robots["aloha"].description, ProximityConfig(allowed_contacts=(("gripper", "table"),)))
     text = (ROOT / "config" / "robots" / "aloha.yaml").read_text()
     assert "    - [vx300s_right/gripper_link, table]\n" in text
