@@ -2,9 +2,10 @@
 # running queued tasks with the shipped Adaptor policy. Paths are relative to this file.
 #   adaptor serve --config config/aloha-sim.yaml
 # Each assisted task is judged by the scene itself (the cube held by the left gripper, off the
-# table), not by an operator's confirmation. Not yet working end to end: a hand-over recorded
-# through Cartesian teleop leaves the right arm behind the demonstration (the ViperX wrist
-# singularity band slows and halts teleop), a state the policy was not trained on (README).
+# table), not by an operator's confirmation. A hand-over recorded through Cartesian teleop does
+# not work yet: the ViperX wrist singularity band slows and halts teleop, which leaves the right
+# arm behind the demonstration, a state the policy was not trained on (README). Handed over
+# in joint space, the policy finishes 14 of 20 tasks (python bench/assist.py --seeds 20).
 robot_config: robots/aloha.yaml
 devices: virtual
 virtual:
@@ -19,4 +20,6 @@ assist:
   policy: ../policies/checkpoints/transfer_cube
   queue: local
   replan_steps: 10          # 0.2 s of each 50-action chunk at 50 Hz (adaptor eval's default)
+  ensemble_m: 0.01          # average overlapping chunks (ACT): the sampled chunks' jitter would
+                            # otherwise be clamped by the 600 rad/s^3 jerk limit, the arm trailing
   max_task_s: 20.0

@@ -303,6 +303,12 @@ class AssistConfig(ConfigModel):
     lease_s: float = Field(5.0, gt=0, le=600, allow_inf_nan=False)
     heartbeat_s: float = Field(1.0, gt=0, le=60, allow_inf_nan=False)
     replan_steps: int = Field(10, ge=1)
+    ensemble_m: float | None = Field(None, ge=0, le=10, allow_inf_nan=False)
+    """Temporal ensembling of overlapping chunks (ACT): the action for a time is the mean of
+    every chunk's prediction for it, weights ``exp(-m i)`` with i = 0 for the oldest; ``null``:
+    off, the newest chunk alone. A sampled (flow-matching) chunk is jerky from action to action
+    and jumps where chunks meet; the safety monitor's jerk limit then slows the arm behind the
+    policy. Ensembling smooths both."""
     max_task_s: float = Field(60.0, gt=0, allow_inf_nan=False)
     success_hold_s: float = Field(0.5, ge=0, le=60, allow_inf_nan=False)
     """How long [s] a simulated task's success check must pass without a break before the task

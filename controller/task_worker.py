@@ -175,7 +175,7 @@ class TaskWorker:
             arms = self.policy.arms
             n = loop.arms[arms[0]].spec.n_joints
             executor = ChunkExecutor(self.policy, layout_for(arms, n), self.action_dt_s,
-                                     execute_steps=self.config.replan_steps)  # fmt: skip
+                                     execute_steps=self.config.replan_steps, ensemble_m=self.config.ensemble_m)  # fmt: skip
             for arm, source in executor.sources().items():
                 loop.set_source(arm, source)
             next_beat = time.monotonic() + self.config.heartbeat_s

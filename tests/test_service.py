@@ -293,3 +293,39 @@ def test_a_task_succeeds_only_once_its_success_check_has_held(served):
     assert done.state.value == "failed" and done.result["chunks"] == 0
     assert done.result["reason"].startswith("the task's success check passed before the policy moved")
     assert all(np.allclose(node.loop.states[a].position_rad, before[a], atol=1e-3) for a in node.arms)
+
+
+def test_assist_ensemble_m_blends_overlapping_chunks_into_the_commands(served):
+    """``assist.ensemble_m`` reaches the task's executor: a policy whose chunks disagree (each
+    call's chunk sits 0.03 rad to the other side of where the arm started) drives the arm back
+    and forth when the newest chunk alone is executed, and much less when overlapping chunks
+    are averaged, as ACT's temporal ensembling does for a sampled policy's jitter."""
+    node, _ = served
+    worker = node.worker
+    arm = node.arms[0]
+
+    def span_rad(ensemble_m: float | None) -> float:
+        worker.config = worker.config.model_copy(update={"max_task_s": 2.5, "ensemble_m": ensemble_m})
+        base: list[np.ndarray] = []
+
+        def alternating(state: np.ndarray, intent: np.ndarray, times_s: np.ndarray) -> np.ndarray:
+            base.append(state.copy())
+            row = base[0].copy()
+            row[0] += 0.03 if len(base) % 2 else -0.03
+            return np.tile(row, (50, 1))
+
+        worker.policy.policy = alternating
+        task = worker.queue.add(node.name, "dither", intent=_hold_task(node))
+        seen, end = [], time.monotonic() + 10.0
+        while worker.queue.get(task.id).state.value not in ("succeeded", "failed") and time.monotonic() < end:
+            command = node.loop.commands.get(arm)
+            if len(base) >= 3 and command is not None:  # past the first chunks' approach
+                seen.append(float(command.position_rad[0]))
+            time.sleep(0.005)
+        assert len(base) >= 6, f"only {len(base)} chunks were planned"
+        return max(seen) - min(seen)
+
+    newest_only = span_rad(None)
+    ensembled = span_rad(0.01)
+    assert newest_only > 0.04, newest_only  # each re-plan swings it toward the other side
+    assert ensembled < 0.5 * newest_only, (ensembled, newest_only)
