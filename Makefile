@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(PY) bench/policy.py
 	$(PY) bench/latency.py
 	$(PY) bench/assist.py
+	$(PY) bench/assist_ablation.py
 
 clean:
 	rm -rf $(VENV) bench/.venv-* bench/results

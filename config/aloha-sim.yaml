@@ -5,7 +5,7 @@
 # table), not by an operator's confirmation. A hand-over recorded through Cartesian teleop does
 # not work yet: the ViperX wrist singularity band slows and halts teleop, which leaves the right
 # arm behind the demonstration, a state the policy was not trained on (README). Handed over
-# in joint space, the policy finishes 14 of 20 tasks (python bench/assist.py --seeds 20).
+# in joint space, the policy finishes 20 of 20 tasks (python bench/assist.py --seeds 20).
 robot_config: robots/aloha.yaml
 devices: virtual
 virtual:
@@ -20,6 +20,6 @@ assist:
   policy: ../policies/checkpoints/transfer_cube
   queue: local
   replan_steps: 10          # 0.2 s of each 50-action chunk at 50 Hz (adaptor eval's default)
-  ensemble_m: 0.01          # average overlapping chunks (ACT): the sampled chunks' jitter would
-                            # otherwise be clamped by the 600 rad/s^3 jerk limit, the arm trailing
+  ensemble_m: 0.01          # average overlapping chunks (ACT): smooths the sampled chunks' jitter
+                            # and the jumps where chunks meet, which the monitor's jerk limit clamps
   max_task_s: 20.0

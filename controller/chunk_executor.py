@@ -98,6 +98,7 @@ class ChunkExecutor:
         self._lock = threading.Lock()
         self._chunks: list[_Chunk] = []
         self._states: dict[str, JointState] = {}
+        self._state_tick_s: dict[str, float] = {}  # the tick each arm's newest state came with
         self._planning = False
         self._next_plan_s = -np.inf
         self._thread: threading.Thread | None = None
@@ -111,9 +112,14 @@ class ChunkExecutor:
 
     # -- planning ------------------------------------------------------------------------------
     def _maybe_plan(self, now_s: float) -> None:
-        """Start planning when the executed part of the newest chunk is used up (never twice)."""
+        """Start planning when the executed part of the newest chunk is used up (never twice),
+        once every arm has given its state of this tick: the loop asks the arms in turn, and a
+        plan started at the first arm's call would see the others one tick late. An arm the loop
+        stops asking (disabled) therefore stops the planning, and the other arms hold."""
         with self._lock:
-            if self._planning or now_s < self._next_plan_s or len(self._states) < len(self.layout):
+            if self._planning or now_s < self._next_plan_s:
+                return
+            if len(self._states) < len(self.layout) or any(t != now_s for t in self._state_tick_s.values()):
                 return
             self._planning = True
             obs = Observation(now_s, dict(self._states), self.observe() if self.observe else {})
@@ -176,6 +182,7 @@ class ChunkExecutor:
     def command(self, arm: str, now_s: float, state: JointState) -> JointCommand | None:
         with self._lock:
             self._states[arm] = state
+            self._state_tick_s[arm] = now_s
         self._maybe_plan(now_s)
         action = self.action_at(now_s)
         if action is None:

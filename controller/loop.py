@@ -241,7 +241,18 @@ class ControlLoop:
     def _set_source(self, arm: str, source: CommandSource | None, target_rad: np.ndarray | None) -> None:
         now = self.clock.now()
         if source is None:
-            self.sources.pop(arm, None)
+            if self.sources.pop(arm, None) is not None and self.monitor.filters[arm].ready:
+                # Teleop's channel idled while the source drove; its smoother holds a state from
+                # before (the hand-over, or the last tick the monitor changed the source's
+                # command). Continue from what was sent last, gripper included, so the arm stays
+                # where the source left it instead of moving back (and letting go of an object).
+                f = self.monitor.filters[arm]
+                channel = self.channels[arm]
+                channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)
+                channel.q_target[:] = f.q_rad
+                sent = self.commands.get(arm)
+                if sent is not None and sent.gripper_position_m is not None:
+                    channel.gripper_target_m = sent.gripper_position_m
             self.monitor.set_joint_space(arm, False)
             self.monitor.hold(arm, None, now)
             return

@@ -101,6 +101,24 @@ def test_interpolation_and_ensembling_between_chunks():
     assert a == pytest.approx((w[0] * (10 + 4) + w[1] * (20 + 0)) / w.sum())  # the oldest weighs most
 
 
+def test_a_plan_sees_every_arm_in_the_same_tick():
+    """The loop asks the arms in turn; a re-plan due at the first arm's call waits for the
+    second's state of that tick instead of planning from its previous one."""
+    seen: list[dict[str, float]] = []
+
+    def policy(obs: Observation) -> np.ndarray:
+        seen.append({arm: float(s.position_rad[0]) for arm, s in obs.states.items()})
+        return np.zeros((H, 2))
+
+    ex = ChunkExecutor(policy, layout_for(["left", "right"], 1, gripper=False), DT, execute_steps=4)
+    for tick in range(13):  # each arm's state is its tick number
+        for arm in ("left", "right"):
+            ex.command(arm, tick * DT, JointState(tick * DT, np.array([float(tick)]), np.zeros(1)))
+            ex.wait_idle()
+    assert len(seen) == 4  # ticks 0, 4, 8, 12
+    assert all(obs["left"] == obs["right"] for obs in seen), seen
+
+
 def test_a_late_or_failing_policy_makes_the_arms_hold(robots, service):
     runtime = _runtime(robots, service)
     try:
@@ -177,3 +195,39 @@ def test_bad_arguments_are_refused():
     ex.command("a", 0.0, JointState(0.0, np.zeros(1), np.zeros(1)))
     ex.wait_idle()
     assert ex.plan_errors == 1 and "shape" in ex.last_error
+
+
+def test_an_arm_handed_back_holds_where_the_source_left_it(robots, service):
+    """Handing an arm back to teleop (a task's end, the operator letting go) keeps it where the
+    source left it, gripper included. It used to return to teleop's last target from before the
+    source took the arm: the arm moved back on its own, and an arm holding an object let go."""
+    runtime = _runtime(robots, service)
+    try:
+        loop = runtime.loop
+        loop.start()
+        home = {a: loop.states[a].position_rad.copy() for a in ("left", "right")}
+        grip0 = loop.states["left"].gripper_position_m
+        target = np.concatenate([np.r_[home[a], 0.0] for a in ("left", "right")])
+        target[0] += 0.4  # left waist
+        target[6] = target[13] = grip0 + 0.03  # both grippers opening by 3 cm
+
+        def policy(obs: Observation) -> np.ndarray:
+            return np.tile(target, (H, 1))
+
+        executor = ChunkExecutor(policy, layout_for(["left", "right"], 6), DT, execute_steps=5)
+        for arm, source in executor.sources().items():
+            loop.set_source(arm, source)
+        for _ in range(100):  # 2 s: there, and at rest
+            _run(runtime, DT)
+            executor.wait_idle()
+        there = loop.states["left"].position_rad.copy()
+        assert there[0] == pytest.approx(target[0], abs=0.02)
+        grip_there = loop.states["left"].gripper_position_m
+        assert grip_there == pytest.approx(target[6], abs=0.005)
+        for arm in ("left", "right"):
+            loop.set_source(arm, None)
+        _run(runtime, 1.0)
+        assert np.abs(loop.states["left"].position_rad - there).max() < 0.01
+        assert loop.states["left"].gripper_position_m == pytest.approx(grip_there, abs=0.003)
+    finally:
+        runtime.close()

@@ -4,10 +4,12 @@
 # (XM540-W270 ~3.2 rad/s on shoulder/elbow, XM430-W350 ~4.8 rad/s on the wrist).
 # Acceleration and jerk: ALOHA runs its puppet arms with the servos' profile off (profile
 # velocity and acceleration 0 in its puppet mode configs), so they follow as fast as their torque
-# allows. The limits here are the monitor's envelope around that: gym-aloha's scripted motions
-# reach ~50 rad/s^2 at their waypoint corners (p99 7 rad/s^2); at 8 rad/s^2 and 80 rad/s^3 the
-# filter's lag cost the shipped policy half its lock-step Transfer Cube successes (2/4 against
-# 4/4 at these values, seeds 100000-100003, hand-over at step 40).
+# allows. The limits here are the monitor's envelope around that. gym-aloha's scripted Transfer
+# Cube commands (the shipped policy's training data) reach 47 rad/s^2 and 3,500 rad/s^3 at p99 of
+# their ticks (111 and 5,900 at most) at the waypoint corners. At 30 rad/s^2 and 600 rad/s^3 the
+# filter changed 66 % of the policy's commands, even with its chunks ensembled; at these values it
+# clamps 1-5 %. Through the service the policy then finishes 20 of 20 hand-overs, against 3 of 10
+# at 30 / 600 without ensembling (README, "Assisted Transfer Cube through the service").
 robot: aloha
 description: vx300s
 control_rate_hz: 50         # ALOHA/ACT record and replay at DT = 0.02 s
@@ -26,12 +28,12 @@ arms:
     driver: viperx
     bus: {port: /dev/ttyDXL_puppet_right}
 joints:
-  waist:        {position_rad: [-3.14158, 3.14158], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
-  shoulder:     {position_rad: [-1.85005, 1.25664], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
-  elbow:        {position_rad: [-1.76278, 1.6057], velocity_rad_s: 3.0, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
-  forearm_roll: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
-  wrist_angle:  {position_rad: [-1.8675, 2.23402], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
-  wrist_rotate: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 30.0, jerk_rad_s3: 600.0}
+  waist:        {position_rad: [-3.14158, 3.14158], velocity_rad_s: 3.0, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
+  shoulder:     {position_rad: [-1.85005, 1.25664], velocity_rad_s: 3.0, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
+  elbow:        {position_rad: [-1.76278, 1.6057], velocity_rad_s: 3.0, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
+  forearm_roll: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
+  wrist_angle:  {position_rad: [-1.8675, 2.23402], velocity_rad_s: 4.5, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
+  wrist_rotate: {position_rad: [-3.14158, 3.14158], velocity_rad_s: 4.5, acceleration_rad_s2: 60.0, jerk_rad_s3: 3000.0}
 gripper:
   range_m: [0.042, 0.114]   # finger slides 0.021..0.057 m each
   # A normalised gripper (recordings, the policy's state and actions) in ALOHA's convention, which
