@@ -194,3 +194,82 @@ def test_the_aloha_gripper_is_normalised_the_way_the_policys_data_is(aloha):
     assert normalise_gripper(0.021) == pytest.approx(0.0647, abs=1e-4)
     # Commanding normalised 0 asks for less than the fingers can close: the monitor clamps it.
     assert spec.clamp(gripper_opening_m(0.0)) == spec.min_m == 0.042
+
+
+class _ExpertJoints:
+    """The operator's part in joint space: one arm's columns of the expert's 50 Hz commands,
+    from the first tick it is asked; after the last one it holds it."""
+
+    def __init__(self, actions: np.ndarray, joints: slice, gripper: int) -> None:
+        self.actions, self.joints, self.gripper = actions, joints, gripper
+        self.t0_s: float | None = None
+
+    def done(self, now_s: float) -> bool:
+        return self.t0_s is not None and now_s - self.t0_s >= len(self.actions) * 0.02
+
+    def command(self, now_s: float, state: JointState):  # noqa: ANN201
+        from drivers import JointCommand
+
+        self.t0_s = now_s if self.t0_s is None else self.t0_s
+        row = self.actions[min(int((now_s - self.t0_s) / 0.02), len(self.actions) - 1)]
+        q = row[self.joints]
+        return JointCommand(now_s, q, np.zeros_like(q), gripper_opening_m(float(row[self.gripper])))
+
+
+def test_the_shipped_policy_finishes_a_hand_over_through_the_service_and_the_arms_keep_the_cube(tmp_path, aloha):
+    """The learned Transfer Cube policy in ``adaptor serve``'s real-time path (the chunk
+    executor with ensembling, the safety monitor, the virtual DYNAMIXEL servos): the operator
+    drives both arms for the expert's first 0.8 s in joint space and lets go; the task is queued
+    with those commands as its intent, and the policy hands the cube over (the scene's check,
+    held 0.5 s). After the task the arms are handed back, holding: the left gripper keeps the
+    cube up (it used to return to its opening from before the task and drop it)."""
+    path = ROOT / "config" / "aloha-sim.yaml"
+    service, robot = load_service_config(path)
+    seed = service.virtual.seed
+    task = make_task("transfer_cube")
+    sim0, arms0 = make_rig(task, aloha.description, aloha.arm_specs)
+    demo = run_episode(task, EXPERTS["transfer_cube"](), sim0, arms0, np.random.RandomState(seed))
+    part = demo.action[:40]
+    service = service.model_copy(update={
+        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
+        "safety_log_dir": str(tmp_path / "safety"),
+        "assist": service.assist.model_copy(update={"max_task_s": 15.0}),
+    })  # fmt: skip
+    outcomes = []
+    for _ in range(2):  # bench/assist.py: 20 of 20; a second try covers a stall of a loaded host
+        node = RobotService(service, robot, service_path=path)
+        node.start()
+        try:
+            loop, queue = node.loop, node.worker.queue
+            sim, scene = node.runtime.virtual.sim, node.runtime.virtual.task
+            sources = {"left": _ExpertJoints(part, slice(0, 6), 6), "right": _ExpertJoints(part, slice(7, 13), 13)}
+            for arm, source in sources.items():
+                loop.set_source(arm, source, target_rad=part[0][source.joints])
+            while not all(s.done(loop.clock.now()) for s in sources.values()):
+                time.sleep(0.01)
+            for arm in sources:
+                loop.set_source(arm, None)
+            intent = {"trajectory": part.tolist(), "times_s": (np.arange(len(part)) * 0.02).tolist()}
+            t = queue.add(robot.config.robot, "hand the cube to the left gripper", intent=intent)
+            while (current := queue.get(t.id)).state.value not in ("succeeded", "failed", "cancelled"):
+                time.sleep(0.05)
+            outcomes.append(current.result["reason"])
+            if current.state.value != "succeeded":
+                continue
+            assert current.result["reason"] == "the task's success check passed for 0.5 s"
+            assert current.result["chunks"] > 10 and node.loop.monitor.book.category.name == "NONE"
+            assert node.worker.current is None and not loop.sources  # handed back
+            sent = {arm: loop.commands[arm].position_rad.copy() for arm in sources}
+            time.sleep(1.0)
+            with sim.lock:
+                held = scene.success(sim)
+                z = float(scene.object_poses(sim)["box"].xyz_m[2])
+            assert held and z > 0.08, (held, z)  # still up in the left gripper a second later
+            for arm in sources:  # and the arms stay where the policy left them
+                moved = np.abs(loop.commands[arm].position_rad - sent[arm]).max()
+                assert moved < 0.02, f"{arm} arm moved {moved:.3f} rad after the hand-back"
+            break
+        finally:
+            node.stop()
+    else:
+        pytest.fail(f"the policy never finished the hand-over: {outcomes}")
