@@ -106,6 +106,23 @@ def test_the_simulated_operator_streams_both_hands_from_the_arms_start(aloha):
     assert np.linalg.norm(low[:2] - cube[:2]) < 0.05 and low[2] < cube[2] + 0.06
 
 
+def _aloha_service(tmp_path: Path, aloha, **assist: object) -> tuple:  # noqa: ANN001
+    """``config/aloha-sim.yaml`` writing into ``tmp_path`` (15 s per task, ``assist`` overrides),
+    and the scripted expert's successful lock-step episode of its scene's seed."""
+    path = ROOT / "config" / "aloha-sim.yaml"
+    service, robot = load_service_config(path)
+    task = make_task("transfer_cube")
+    sim0, arms0 = make_rig(task, aloha.description, aloha.arm_specs)
+    demo = run_episode(task, EXPERTS["transfer_cube"](), sim0, arms0, np.random.RandomState(service.virtual.seed))
+    assert demo.success
+    service = service.model_copy(update={
+        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
+        "safety_log_dir": str(tmp_path / "safety"),
+        "assist": service.assist.model_copy(update={"max_task_s": 15.0, **assist}),
+    })  # fmt: skip
+    return path, service, robot, demo
+
+
 def test_assisted_tasks_are_judged_by_the_scene_a_replayed_demonstration_succeeds(tmp_path, aloha):
     """The whole assisted path on the Transfer Cube scene, judged by its physics: the scripted
     expert's demonstration (a lock-step episode of the same seed) queued as an inline intent and
@@ -113,18 +130,7 @@ def test_assisted_tasks_are_judged_by_the_scene_a_replayed_demonstration_succeed
     proximity check (the grippers' allowed contact) and the virtual DYNAMIXEL servos. A replay of
     its first 1.5 s never reaches the cube: failed when ``max_task_s`` runs out. The whole of it
     hands the cube over: succeeded by the scene's own check, not by an operator."""
-    path = ROOT / "config" / "aloha-sim.yaml"
-    service, robot = load_service_config(path)
-    seed = service.virtual.seed
-    task = make_task("transfer_cube")
-    sim0, arms0 = make_rig(task, aloha.description, aloha.arm_specs)
-    demo = run_episode(task, EXPERTS["transfer_cube"](), sim0, arms0, np.random.RandomState(seed))
-    assert demo.success
-    service = service.model_copy(update={
-        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
-        "safety_log_dir": str(tmp_path / "safety"),
-        "assist": service.assist.model_copy(update={"policy": "replay", "max_task_s": 15.0}),
-    })  # fmt: skip
+    path, service, robot, demo = _aloha_service(tmp_path, aloha, policy="replay")
     def intent(steps: int) -> dict:
         return {"trajectory": demo.action[:steps].tolist(), "times_s": (np.arange(steps) * demo.dt_s).tolist()}
 
@@ -223,18 +229,8 @@ def test_the_shipped_policy_finishes_a_hand_over_through_the_service_and_the_arm
     with those commands as its intent, and the policy hands the cube over (the scene's check,
     held 0.5 s). After the task the arms are handed back, holding: the left gripper keeps the
     cube up (it used to return to its opening from before the task and drop it)."""
-    path = ROOT / "config" / "aloha-sim.yaml"
-    service, robot = load_service_config(path)
-    seed = service.virtual.seed
-    task = make_task("transfer_cube")
-    sim0, arms0 = make_rig(task, aloha.description, aloha.arm_specs)
-    demo = run_episode(task, EXPERTS["transfer_cube"](), sim0, arms0, np.random.RandomState(seed))
+    path, service, robot, demo = _aloha_service(tmp_path, aloha)
     part = demo.action[:40]
-    service = service.model_copy(update={
-        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path)}),
-        "safety_log_dir": str(tmp_path / "safety"),
-        "assist": service.assist.model_copy(update={"max_task_s": 15.0}),
-    })  # fmt: skip
     outcomes = []
     for _ in range(2):  # bench/assist.py: 20 of 20; a second try covers a stall of a loaded host
         node = RobotService(service, robot, service_path=path)
