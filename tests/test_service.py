@@ -47,8 +47,11 @@ def served(robots, service, tmp_path):
         "safety_log_dir": str(tmp_path / "safety"),
     })  # fmt: skip
     loaded = robots["piper"]
-    # the shared 2-core host stalls now and then: the fault-suite bounds (see tests/faults)
-    safety = loaded.config.safety.model_copy(update={"feedback_timeout_s": 0.1, "max_missed_deadlines": 60})
+    # the shared 2-core host stalls now and then: the fault-suite bounds (see tests/faults), and
+    # test_service_demo's feedback-loss bound (a stall starves the virtual CAN devices' threads:
+    # 53 % of the feedback missing over 0.5 s once e-stopped an assisted task here)
+    safety = loaded.config.safety.model_copy(update={"feedback_timeout_s": 0.1, "max_missed_deadlines": 60,
+                                                     "max_feedback_loss": 0.9})  # fmt: skip
     loaded = type(loaded)(loaded.path, loaded.config.model_copy(update={"safety": safety}), loaded.description,
                           loaded.arm_specs, loaded.buses)  # fmt: skip
     # Opened before the service's loop runs: zenoh.open holds the interpreter for ~0.2 s, which
