@@ -199,8 +199,9 @@ def test_bad_arguments_are_refused():
 
 def test_an_arm_handed_back_holds_where_the_source_left_it(robots, service):
     """Handing an arm back to teleop (a task's end, the operator letting go) keeps it where the
-    source left it, gripper included. It used to return to teleop's last target from before the
-    source took the arm: the arm moved back on its own, and an arm holding an object let go."""
+    source left it, gripper included. It used to continue from teleop's stale smoother state and
+    old gripper target: the arm moved on its own (the waist 17 mrad here), and a gripper could
+    open on what it held."""
     runtime = _runtime(robots, service)
     try:
         loop = runtime.loop

@@ -15,7 +15,7 @@ from controller.recorder import RecordingLayout
 from controller.robot import build_runtime
 from controller.service import RobotService
 from controller.task_worker import AdaptorChunkPolicy
-from drivers import ConfigError, JointState
+from drivers import ConfigError, JointCommand, JointState
 from safety.scales import ProximityScale
 from sim.aloha_tasks import START_ARM_POSE_RAD, make_task
 from sim.devices import start_virtual_robot
@@ -213,9 +213,7 @@ class _ExpertJoints:
     def done(self, now_s: float) -> bool:
         return self.t0_s is not None and now_s - self.t0_s >= len(self.actions) * 0.02
 
-    def command(self, now_s: float, state: JointState):  # noqa: ANN201
-        from drivers import JointCommand
-
+    def command(self, now_s: float, state: JointState) -> JointCommand:
         self.t0_s = now_s if self.t0_s is None else self.t0_s
         row = self.actions[min(int((now_s - self.t0_s) / 0.02), len(self.actions) - 1)]
         q = row[self.joints]
@@ -227,8 +225,9 @@ def test_the_shipped_policy_finishes_a_hand_over_through_the_service_and_the_arm
     executor with ensembling, the safety monitor, the virtual DYNAMIXEL servos): the operator
     drives both arms for the expert's first 0.8 s in joint space and lets go; the task is queued
     with those commands as its intent, and the policy hands the cube over (the scene's check,
-    held 0.5 s). After the task the arms are handed back, holding: the left gripper keeps the
-    cube up (it used to return to its opening from before the task and drop it)."""
+    held 0.5 s). After the task the arms are handed back and hold: the cube stays up in the left
+    gripper and the arms stay where the policy left them (a hand-back used to send an arm toward
+    teleop's stale target and its gripper to teleop's old opening)."""
     path, service, robot, demo = _aloha_service(tmp_path, aloha)
     part = demo.action[:40]
     outcomes = []
