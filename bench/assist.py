@@ -40,11 +40,11 @@ sys.path.insert(0, str(ROOT))
 from controller.config import load_service_config  # noqa: E402
 from controller.evaluate import EvalConfig, evaluate  # noqa: E402
 from controller.service import RobotService  # noqa: E402
-from drivers import JointCommand, JointState  # noqa: E402
 from policies.policy import Policy  # noqa: E402
 from sim.aloha_tasks import make_task  # noqa: E402
 from sim.operator import OperatorProficiency  # noqa: E402
-from sim.scripted_experts import DT_S, EXPERTS, gripper_opening_m, make_rig, run_episode  # noqa: E402
+from sim.operator_expert import PlayedCommands  # noqa: E402
+from sim.scripted_experts import DT_S, EXPERTS, make_rig, run_episode  # noqa: E402
 
 SERVICE = ROOT / "config" / "aloha-sim.yaml"
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -54,26 +54,6 @@ def _port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class _Played:
-    """One arm's part of recorded 14-D commands, played at their own rate from the first tick;
-    after the last one it holds it."""
-
-    def __init__(self, actions: np.ndarray, joints: slice, gripper: int) -> None:
-        self.actions, self.joints, self.gripper = actions, joints, gripper
-        self.t0_s: float | None = None
-
-    def finished(self, now_s: float) -> bool:
-        return self.t0_s is not None and now_s - self.t0_s >= len(self.actions) * DT_S
-
-    def command(self, now_s: float, state: JointState) -> JointCommand:
-        if self.t0_s is None:
-            self.t0_s = now_s
-        k = min(int((now_s - self.t0_s) / DT_S), len(self.actions) - 1)
-        row = self.actions[k]
-        q = row[self.joints]
-        return JointCommand(now_s, q, np.zeros_like(q), gripper_opening_m(float(row[self.gripper])))
 
 
 def _through_service(seed: int, demo: np.ndarray, handover: int, policy: str, data: Path) -> dict[str, object]:
@@ -90,7 +70,7 @@ def _through_service(seed: int, demo: np.ndarray, handover: int, policy: str, da
     try:
         loop, queue = node.loop, node.worker.queue
         part = demo[:handover]
-        sources = {"left": _Played(part, slice(0, 6), 6), "right": _Played(part, slice(7, 13), 13)}
+        sources = {"left": PlayedCommands(part, slice(0, 6), 6), "right": PlayedCommands(part, slice(7, 13), 13)}
         for arm, source in sources.items():
             loop.set_source(arm, source, target_rad=part[0][sources[arm].joints])
         while not all(s.finished(loop.clock.now()) for s in sources.values()):

@@ -160,6 +160,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from policies.dataset import DatasetConfig
     from policies.episodes import EpisodeIndex, read_episode
     from policies.train import TrainConfig, train
 
@@ -178,8 +179,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
             print("adaptor train: --lora-rank fine-tunes a pretrained model; give it --init-from", file=sys.stderr)
             return 2
         lora = LoraSettings(rank=args.lora_rank, alpha=2.0 * args.lora_rank)
-    from policies.dataset import DatasetConfig
-
     dataset = DatasetConfig(settle_probability=args.settle_prob)
     out = train(episodes, args.out, dataset_config=dataset, config=config, resume=args.resume,
                 init_from=args.init_from, lora=lora)  # fmt: skip

@@ -248,8 +248,7 @@ class ControlLoop:
                 # where the source left it instead of moving back (and letting go of an object).
                 f = self.monitor.filters[arm]
                 channel = self.channels[arm]
-                channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)
-                channel.q_target[:] = f.q_rad
+                channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)  # the idle hold takes q_target from it
                 sent = self.commands.get(arm)
                 if sent is not None and sent.gripper_position_m is not None:
                     channel.gripper_target_m = sent.gripper_position_m

@@ -320,7 +320,7 @@ class CapsuleModel:
         self._cap_start = np.array([c.point_index for c in self.capsules], dtype=np.int64)
         self._radius = np.array([c.radius_m for c in self.capsules])
         self.reference_q_by_arm = self._reference(reference_q_by_arm)
-        allowed = self._allowed(allowed_contacts)
+        allowed = check_allowed_contacts(self.capsule_names, allowed_contacts)
         pairs = self._candidate_pairs()
         candidates = [p for p in pairs if frozenset(self.pair_key(p)) not in allowed]
         #: the pairs :paramref:`allowed_contacts` took out of the check
@@ -345,9 +345,6 @@ class CapsuleModel:
 
     def pair_key(self, p: CapsulePair) -> tuple[str, str]:
         return self.capsules[p.i].name, "table" if p.j == PAIR_TABLE else self.capsules[p.j].name
-
-    def _allowed(self, contacts: tuple[tuple[str, str], ...] | list[tuple[str, str]]) -> set[frozenset[str]]:
-        return check_allowed_contacts(self.capsule_names, contacts)
 
     def _candidate_pairs(self) -> list[CapsulePair]:
         pairs = []

@@ -19,15 +19,16 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from drivers import ArmSpec
+from drivers import ArmSpec, JointCommand, JointState
 from drivers.description import RobotDescription
 
 from .aloha_tasks import make_task
 from .expert_path import ExpertPath
 from .operator import OperatorProficiency, SimulatedOperator
-from .scripted_experts import DT_S, EXPERTS, ExpertObservation, ScriptedPolicy, Waypoint, _Rig, make_rig
+from .scripted_experts import (DT_S, EXPERTS, ExpertObservation, ScriptedPolicy, Waypoint, _Rig, gripper_opening_m,
+                               make_rig)
 
-__all__ = ["OperatorExpert", "HandStream", "expert_hand_streams"]
+__all__ = ["OperatorExpert", "HandStream", "PlayedCommands", "expert_hand_streams"]
 
 
 class OperatorExpert(ScriptedPolicy):
@@ -126,3 +127,31 @@ def expert_hand_streams(
     finally:
         for arm in arms.values():
             arm.close()
+
+
+class PlayedCommands:
+    """An operator's part in joint space: one arm's columns of recorded 50 Hz ALOHA-layout
+    commands (normalised gripper), played from the first tick it is asked at their own rate,
+    the last one held. A ``controller.loop.CommandSource`` for ``ControlLoop.set_source``: the
+    hand-over to a policy without Cartesian teleop (which the ViperX wrist singularity halts).
+
+    Args:
+        actions: (T, 14) commands, e.g. a scripted episode's ``action``.
+        joints: the arm's joint columns.
+        gripper: the arm's gripper column.
+    """
+
+    def __init__(self, actions: np.ndarray, joints: slice, gripper: int) -> None:
+        self.actions, self.joints, self.gripper = actions, joints, gripper
+        self.t0_s: float | None = None
+
+    def finished(self, now_s: float) -> bool:
+        """Whether the last command's tick has passed."""
+        return self.t0_s is not None and now_s - self.t0_s >= len(self.actions) * DT_S
+
+    def command(self, now_s: float, state: JointState) -> JointCommand:
+        if self.t0_s is None:
+            self.t0_s = now_s
+        row = self.actions[min(int((now_s - self.t0_s) / DT_S), len(self.actions) - 1)]
+        q = row[self.joints]
+        return JointCommand(now_s, q, np.zeros_like(q), gripper_opening_m(float(row[self.gripper])))

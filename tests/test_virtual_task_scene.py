@@ -15,11 +15,11 @@ from controller.recorder import RecordingLayout
 from controller.robot import build_runtime
 from controller.service import RobotService
 from controller.task_worker import AdaptorChunkPolicy
-from drivers import ConfigError, JointCommand, JointState
+from drivers import ConfigError, JointState
 from safety.scales import ProximityScale
 from sim.aloha_tasks import START_ARM_POSE_RAD, make_task
 from sim.devices import start_virtual_robot
-from sim.operator_expert import expert_hand_streams
+from sim.operator_expert import PlayedCommands, expert_hand_streams
 from sim.scripted_experts import EXPERTS, gripper_opening_m, make_rig, normalise_gripper, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -202,24 +202,6 @@ def test_the_aloha_gripper_is_normalised_the_way_the_policys_data_is(aloha):
     assert spec.clamp(gripper_opening_m(0.0)) == spec.min_m == 0.042
 
 
-class _ExpertJoints:
-    """The operator's part in joint space: one arm's columns of the expert's 50 Hz commands,
-    from the first tick it is asked; after the last one it holds it."""
-
-    def __init__(self, actions: np.ndarray, joints: slice, gripper: int) -> None:
-        self.actions, self.joints, self.gripper = actions, joints, gripper
-        self.t0_s: float | None = None
-
-    def done(self, now_s: float) -> bool:
-        return self.t0_s is not None and now_s - self.t0_s >= len(self.actions) * 0.02
-
-    def command(self, now_s: float, state: JointState) -> JointCommand:
-        self.t0_s = now_s if self.t0_s is None else self.t0_s
-        row = self.actions[min(int((now_s - self.t0_s) / 0.02), len(self.actions) - 1)]
-        q = row[self.joints]
-        return JointCommand(now_s, q, np.zeros_like(q), gripper_opening_m(float(row[self.gripper])))
-
-
 def test_the_shipped_policy_finishes_a_hand_over_through_the_service_and_the_arms_keep_the_cube(tmp_path, aloha):
     """The learned Transfer Cube policy in ``adaptor serve``'s real-time path (the chunk
     executor with ensembling, the safety monitor, the virtual DYNAMIXEL servos): the operator
@@ -237,10 +219,10 @@ def test_the_shipped_policy_finishes_a_hand_over_through_the_service_and_the_arm
         try:
             loop, queue = node.loop, node.worker.queue
             sim, scene = node.runtime.virtual.sim, node.runtime.virtual.task
-            sources = {"left": _ExpertJoints(part, slice(0, 6), 6), "right": _ExpertJoints(part, slice(7, 13), 13)}
+            sources = {"left": PlayedCommands(part, slice(0, 6), 6), "right": PlayedCommands(part, slice(7, 13), 13)}
             for arm, source in sources.items():
                 loop.set_source(arm, source, target_rad=part[0][source.joints])
-            while not all(s.done(loop.clock.now()) for s in sources.values()):
+            while not all(s.finished(loop.clock.now()) for s in sources.values()):
                 time.sleep(0.01)
             for arm in sources:
                 loop.set_source(arm, None)
