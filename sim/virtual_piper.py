@@ -12,6 +12,7 @@ import math
 import random
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -67,6 +68,8 @@ GRIPPER_STROKE_MAX_M = 0.07
 """The firmware clamps gripper targets to 0..70 mm."""
 REACHED_TOLERANCE_RAD = 0.002
 """0x2A1 B4 reports "reached" once every joint is this close to its target."""
+MAX_CATCH_UP_S = 0.05
+"""Most motion time one step of the motion thread makes up after it woke late [s]."""
 SUPPLY_V = 24.0
 """Supply voltage reported in 0x261..0x266 [V]."""
 TEMPERATURE_C = 30
@@ -132,6 +135,9 @@ class VirtualPiper:
     other than the injected ones, and a disabled joint going limp (any disabled motor brakes the
     whole simulated arm; the gripper moves only while the arm is enabled). 0x251..0x256 B4-7 carries the joint angle in 0.001 deg
     (the real unit is undocumented). All replies leave in the next feedback burst (<= ``period_s``).
+    The simulated servo gets the setpoint and, as velocity feed-forward, the setpoint's speed over
+    the last period. Two threads serve the bus (:meth:`start`); :meth:`receive` and :meth:`tick`
+    are what they do per frame and per period, for a test that plays the schedule itself.
 
     Fault injection (for tests; thread-safe, changes what goes out on the bus, never the driver):
 
@@ -202,6 +208,12 @@ class VirtualPiper:
         self._target: list[float] | None = None
         self._gripper_target: float | None = None
         self._pending: list[tuple[float, Frame]] = []
+        # motion state (the motion thread's, or tick()'s caller's)
+        self._setpoint: list[float] | None = None
+        self._estop_applied = False
+        self._ticks = 0
+        self._last_tick_s: float | None = None
+        self._trail: deque[tuple[float, list[float]]] = deque()  # (time, setpoint) of recent ticks
         # counters
         self._n_sent = self._n_feedback = self._n_rx = self._n_applied = self._n_ignored = 0
         self._n_rejected = self._n_send_errors = 0
@@ -416,20 +428,24 @@ class VirtualPiper:
             except (can.CanError, OSError, ValueError):
                 self._stop_event.wait(0.05)
                 continue
-            if msg is None:
-                continue
-            with self._lock:
-                self._n_rx += 1
-                if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-                    self._n_rejected += 1
-                    continue
-                cmd = decode_command(msg.arbitration_id, msg.data)
-                if isinstance(cmd, Rejected):
-                    self._n_rejected += 1
-                elif self._apply(cmd, time.perf_counter()):
-                    self._n_applied += 1
-                else:
-                    self._n_ignored += 1
+            if msg is not None:
+                self.receive(msg, time.perf_counter())
+
+    def receive(self, msg: can.Message, now_s: float) -> None:
+        """Take one frame off the bus at ``now_s`` [perf_counter s]: what the receiver thread
+        does with each frame, callable on its own to play a bus in lock-step (a test)."""
+        with self._lock:
+            self._n_rx += 1
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+                self._n_rejected += 1
+                return
+            cmd = decode_command(msg.arbitration_id, msg.data)
+            if isinstance(cmd, Rejected):
+                self._n_rejected += 1
+            elif self._apply(cmd, now_s):
+                self._n_applied += 1
+            else:
+                self._n_ignored += 1
 
     def _apply(self, cmd: object, now: float) -> bool:  # noqa: C901, PLR0911, PLR0912 - one branch per command
         """Change the device state for one command (lock held). Returns False if ignored."""
@@ -523,22 +539,30 @@ class VirtualPiper:
 
     # -- the 200 Hz feedback and motion thread ----------------------------------------------------
     def _tx_loop(self) -> None:
-        setpoint: list[float] | None = None
-        estop_applied = False
-        k = 0
-        last = time.perf_counter()
-        deadline = last
+        deadline = time.perf_counter()
+        self._last_tick_s = deadline
         while not self._stop_event.is_set():
             now = time.perf_counter()
             self._max_late = max(self._max_late, now - deadline)
-            dt = min(max(now - last, 0.0), 2 * self.period_s)
-            last = now
-            setpoint, estop_applied = self._step(now, dt, setpoint, estop_applied, k % self.low_speed_every == 0)
-            k += 1
+            self.tick(now)
             deadline += self.period_s
             if now - deadline > 0.1:  # fell far behind (a stalled host): skip, do not burst
                 deadline = now
             self._stop_event.wait(max(0.0, deadline - time.perf_counter()))
+
+    def tick(self, now_s: float) -> None:
+        """One period of the firmware at ``now_s`` [perf_counter s]: move the setpoint, command
+        the servo, send the feedback burst and the replies due. The motion thread calls it every
+        ``period_s``; a test calls it on its own schedule to play a late or bursty thread."""
+        # The time the firmware's motion would have had since the last tick: a thread woken
+        # late moves the setpoint as far as the joint speed allows in that time (the physics
+        # kept running meanwhile), capped so a long host stall is no leap.
+        last = self._last_tick_s if self._last_tick_s is not None else now_s
+        dt = min(max(now_s - last, 0.0), MAX_CATCH_UP_S)
+        self._last_tick_s = now_s
+        low_speed = self._ticks % self.low_speed_every == 0
+        self._setpoint, self._estop_applied = self._step(now_s, dt, self._setpoint, self._estop_applied, low_speed)
+        self._ticks += 1
 
     def _step(self, now: float, dt: float, setpoint, estop_applied: bool, low_speed: bool):  # noqa: ANN001, ANN202
         backend = self.backend
@@ -558,20 +582,20 @@ class VirtualPiper:
         if all_enabled and backend.lifecycle is ArmLifecycle.INACTIVE:
             backend.enable()
             setpoint = q[:]
+            self._trail.clear()
         elif not all_enabled and backend.lifecycle is ArmLifecycle.ACTIVE:
             backend.disable()
         if estop and not estop_applied:
             backend.stop()
             setpoint = q[:]
+            self._trail.clear()
         estop_applied = estop
         if backend.lifecycle is ArmLifecycle.ACTIVE and not estop:
             setpoint = setpoint if setpoint is not None else q[:]
             max_step = self.max_joint_speed_rad_s * speed / 100.0 * dt
-            vel = [0.0] * 6
             for j in range(6):
-                step = min(max(target[j] - setpoint[j], -max_step), max_step)
-                setpoint[j] += step
-                vel[j] = step / dt if dt > 0 else 0.0
+                setpoint[j] += min(max(target[j] - setpoint[j], -max_step), max_step)
+            vel = self._trail_velocity(now, setpoint)
             backend.write(JointCommand(now, np.array(setpoint), np.array(vel), grip if grip_on else None), now)
         moving = any(abs(t - v) > REACHED_TOLERANCE_RAD for t, v in zip(target, q))
         if forced_status is not None:
@@ -606,6 +630,29 @@ class VirtualPiper:
         n_feedback = len(frames)
         self._send(frames + due, n_feedback)
         return setpoint, estop_applied
+
+    def _trail_velocity(self, now: float, setpoint: list[float]) -> list[float]:
+        """The setpoint's velocity over the last period or more [rad/s], the servo's feed-forward.
+
+        Not this step's own step / dt: a tx thread woken late runs several steps within a
+        millisecond, and a target frame landing in one of them made that a spurious full-speed
+        velocity (and one a step too short to cover a frame, much too low). The servo point
+        leads the setpoint by kv/kp x velocity (0.1 s on the PIPER's shoulder) and is held
+        until the next step, 10-30 ms later on a loaded host, so a spurious 3 rad/s ran the arm
+        up to 0.03 rad past the targets it was sent: past its joint limit at a full-speed
+        approach (tests/test_virtual_piper.py plays such a schedule). Over a period or more the
+        average is the stream's own speed, and at most the joint speed, as the setpoint moves no
+        faster.
+        """
+        trail = self._trail
+        trail.append((now, setpoint[:]))
+        while len(trail) > 1 and trail[1][0] <= now - self.period_s:  # trail[0]: the newest a period old
+            trail.popleft()
+        t_old, old = trail[0]
+        span_s = now - t_old
+        if span_s <= 0.0:
+            return [0.0] * 6
+        return [(s - o) / span_s for s, o in zip(setpoint, old)]
 
     def _send(self, frames: list[Frame], n_feedback: int) -> None:
         with self._lock:
