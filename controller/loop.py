@@ -25,8 +25,8 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers import Arm, ArmLifecycle, DriverError, JointCommand, JointState
-from safety import SafetyEvent, SafetyEventKind, SafetyMonitor, StopCategory
+from drivers import Arm, ArmLifecycle, DriverError, JointCommand, JointState, LimitViolation
+from safety import ImplausibleFeedback, SafetyEvent, SafetyEventKind, SafetyMonitor, StopCategory
 
 from .teleop import TeleopChannel, TeleopState
 
@@ -194,10 +194,26 @@ class ControlLoop:
         for name, arm in self.arms.items():
             arm.connect()
             arm.enable()
-            state = arm.read(self.clock.now())
-            self.channels[name].anchor(state)
-            self.monitor.reset(name, state, self.clock.now())
-            self.states[name] = state
+            self._anchor(name, arm)
+
+    def _anchor(self, name: str, arm: Arm) -> None:
+        """Start the just-enabled arm's command stream where it stands: the monitor first, as it
+        refuses a reading no arm can have (then the arm is disabled again and the error raised),
+        and teleop only from a reading the monitor took.
+
+        Raises:
+            safety.ImplausibleFeedback: a joint reads outside its range (the message says which).
+        """
+        now = self.clock.now()
+        state = arm.read(now)
+        self.states[name] = state
+        try:
+            self.monitor.reset(name, state, now)
+        except ImplausibleFeedback:
+            arm.disable()
+            self.monitor.mark_disabled(name, now)
+            raise
+        self.channels[name].anchor(state)
 
     def engage(self, arm: str | None = None) -> None:
         """Start teleop on one arm (or all): the clutch is taken at the next fresh pose.
@@ -276,6 +292,8 @@ class ControlLoop:
 
         Raises:
             safety.ResetRefused: a cause is still present (the message lists them).
+            safety.ImplausibleFeedback: an arm read out of its range as it came back (it stays
+                disabled; the emergency stop latches again).
         """
         self._call(self._reset_faults)
 
@@ -292,10 +310,7 @@ class ControlLoop:
                 channel.q_target[:] = f.q_rad
                 continue
             arm.enable()
-            state = arm.read(self.clock.now())
-            self.states[name] = state
-            channel.anchor(state)
-            self.monitor.reset(name, state, self.clock.now())
+            self._anchor(name, arm)
 
     def disengage(self, arm: str | None = None) -> None:
         for name in [arm] if arm else list(self.arms):
@@ -322,6 +337,8 @@ class ControlLoop:
 
         Raises:
             RuntimeError: a safety fault is latched.
+            safety.ImplausibleFeedback: an arm read out of its range once enabled (it is
+                disabled again; the emergency stop latches).
         """
         self._call(self._enable_arms, timeout_s=10.0)
 
@@ -332,10 +349,7 @@ class ControlLoop:
             if arm.lifecycle is ArmLifecycle.ACTIVE:
                 continue
             arm.enable()
-            state = arm.read(self.clock.now())
-            self.states[name] = state
-            self.channels[name].anchor(state)
-            self.monitor.reset(name, state, self.clock.now())
+            self._anchor(name, arm)
 
     def arms_at_rest(self, tol_rad_s: float = 1e-3) -> bool:
         """Whether every arm's last command stream has come to rest."""
@@ -403,7 +417,7 @@ class ControlLoop:
             try:
                 self.arms[name].write(command, now_s)
                 monitor.driver_error(name, None, "write")
-            except DriverError as err:
+            except (DriverError, LimitViolation) as err:  # a refused command is no loop crash: it stops the robot
                 self.driver_errors += 1
                 monitor.driver_error(name, err, "write")
             self.commands[name] = command

@@ -2,7 +2,7 @@
 
 from .config import EngageConfig, SafetyConfig, WorkspaceConfig
 from .events import Fault, FaultBook, ResetRefused, SafetyEvent, SafetyEventKind, StopCategory
-from .monitor import ArmSafety, EngagementRefused, SafetyMonitor, SafetyStatus, ScaleProvider
+from .monitor import ArmSafety, EngagementRefused, ImplausibleFeedback, SafetyMonitor, SafetyStatus, ScaleProvider
 
 __all__ = [
     "ArmSafety",
@@ -10,6 +10,7 @@ __all__ = [
     "EngagementRefused",
     "Fault",
     "FaultBook",
+    "ImplausibleFeedback",
     "ResetRefused",
     "SafetyConfig",
     "SafetyEvent",

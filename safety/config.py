@@ -49,6 +49,11 @@ class SafetyConfig(ConfigModel):
 
     position_margin_rad: float = Field(0.02, ge=0, le=0.5, allow_inf_nan=False)
     """Commands stay this far inside each joint's position range [rad]."""
+    feedback_position_tolerance_rad: float = Field(0.05, ge=0, le=0.5, allow_inf_nan=False)
+    """A measured joint this far outside its position range is not believed (a faulty encoder
+    or bus, or an arm moved past its limits by hand) -> emergency stop, and no command stream is
+    anchored on it [rad]. Within it (a stop that overshot the range), anchors are clamped into
+    the range."""
     feedback_timeout_s: float = Field(0.05, gt=0, allow_inf_nan=False)
     """Arm state older than this: feedback lost -> emergency stop [s]."""
     max_feedback_loss: float = Field(0.5, gt=0, le=1.0, allow_inf_nan=False)

@@ -51,6 +51,7 @@ class SafetyEventKind(enum.Enum):
     STALE_POLICY = "stale_policy"
     STALE_FEEDBACK = "stale_feedback"
     FEEDBACK_LOSS = "feedback_loss"
+    FEEDBACK_OUT_OF_RANGE = "feedback_out_of_range"
     LOOP_OVERRUN = "loop_overrun"
     DEVICE_FAULT = "device_fault"
     DRIVER_ERROR = "driver_error"

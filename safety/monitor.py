@@ -3,7 +3,8 @@
 Per tick (:meth:`SafetyMonitor.check`), for the whole robot:
 
 1. **Watchdogs and device reports** — arm feedback older than ``feedback_timeout_s`` or too much
-   of it missing, a driver error, a device-reported fault (:class:`drivers.DeviceFault`), a loop
+   of it missing, a measured joint outside its range by more than
+   ``feedback_position_tolerance_rad`` (never believed: no stream is anchored on it), a driver error, a device-reported fault (:class:`drivers.DeviceFault`), a loop
    overrun streak or an explicit e-stop request raise a latched :class:`~safety.events.Fault`
    with its stop category (table in the README, "Safety").
 2. **Stops** — while a fault calls for PROTECTIVE_STOP or ESTOP, every arm's command is the
@@ -31,13 +32,13 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers import ArmSpec, DeviceFault, FaultSeverity, JointCommand, JointState
+from drivers import AdaptorError, ArmSpec, DeviceFault, FaultSeverity, JointCommand, JointState
 
 from .config import SafetyConfig
 from .events import Fault, FaultBook, ResetRefused, SafetyEvent, SafetyEventKind, StopCategory
 from .limits import FilterReason, JointLimitFilter
 
-__all__ = ["ArmSafety", "EngagementRefused", "SafetyMonitor", "SafetyStatus", "ScaleProvider"]
+__all__ = ["ArmSafety", "EngagementRefused", "ImplausibleFeedback", "SafetyMonitor", "SafetyStatus", "ScaleProvider"]
 
 _SEVERITY = {FaultSeverity.PROTECTIVE: StopCategory.PROTECTIVE_STOP, FaultSeverity.EMERGENCY: StopCategory.ESTOP}
 _REASON_KIND = (
@@ -50,6 +51,11 @@ _REASON_KIND = (
 
 class EngagementRefused(RuntimeError):
     """Engaging was refused: the command is too far from the measured arm (``engage.action: refuse``)."""
+
+
+class ImplausibleFeedback(AdaptorError, RuntimeError):
+    """A measured joint lies outside its range by more than ``feedback_position_tolerance_rad``:
+    no command stream may start from it (the emergency stop is latched too)."""
 
 
 class ScaleProvider(Protocol):
@@ -173,11 +179,18 @@ class SafetyMonitor:
 
         ``now_s``: when the watchdogs start judging this arm's feedback (its age counts from
         the later of this and the state's stamp); default: the state's stamp.
+
+        Raises:
+            ImplausibleFeedback: a joint reads outside its range by more than the tolerance
+                (nothing is anchored; the emergency stop latches).
         """
+        anchor = self._anchor(arm, measured, measured.stamp_s if now_s is None else now_s)
+        if anchor is None:
+            raise ImplausibleFeedback(f"arm {arm!r}: {self.book.faults[f'feedback_out_of_range:{arm}'].event.detail}")
         self._watch_from[arm] = measured.stamp_s if now_s is None else now_s
         self._fresh[arm].clear()
         self._updates_seen[arm] = -1
-        self.filters[arm].reset(measured.position_rad)
+        self.filters[arm].reset(anchor)
         self._gripper[arm] = measured.gripper_position_m
         self._disabled.discard(arm)
 
@@ -226,6 +239,9 @@ class SafetyMonitor:
         """
         if self.book.category >= StopCategory.PROTECTIVE_STOP:
             raise EngagementRefused(f"arm {arm!r}: the robot is stopped ({self.book.category.name}); reset first")
+        anchor = self._anchor(arm, measured, now_s)
+        if anchor is None:
+            raise EngagementRefused(f"arm {arm!r}: {self.book.faults[f'feedback_out_of_range:{arm}'].event.detail}")
         cfg = self.config.engage
         reference = self.filters[arm].q_rad if target_rad is None else np.asarray(target_rad, dtype=float)
         diff = np.abs(reference - measured.position_rad)
@@ -241,7 +257,7 @@ class SafetyMonitor:
             raise EngagementRefused(f"arm {arm!r}: {detail}; move the arm closer or use engage.action: ramp")
         self.book.record(SafetyEvent(now_s, arm, SafetyEventKind.ENGAGE_RAMP, j, mismatch, cfg.max_mismatch_rad,
                                      detail + f"; ramping over {cfg.ramp_s:g} s"))  # fmt: skip
-        self.filters[arm].reset(measured.position_rad)
+        self.filters[arm].reset(anchor)
         self._ramp_start[arm] = now_s
         self._ramp_until[arm] = now_s + cfg.ramp_s
         return True
@@ -280,6 +296,7 @@ class SafetyMonitor:
         book.begin_tick()
         for arm, state in states.items():
             self._watch_feedback(arm, state, now_s)
+            self._anchor(arm, state, now_s)  # judged every tick, anchored on only when asked
             for fault in (device_faults or {}).get(arm, ()):
                 self._device_fault(arm, fault, now_s)
             for (err_arm, operation), detail in self._driver_errors.items():
@@ -461,6 +478,29 @@ class SafetyMonitor:
                     now_s, arm, SafetyEventKind.FEEDBACK_LOSS, -1, loss, cfg.max_feedback_loss,
                     f"{loss:.0%} of the expected feedback missing over {cfg.feedback_window_s:g} s",
                     StopCategory.ESTOP))
+
+    def _anchor(self, arm: str, measured: JointState, now_s: float) -> np.ndarray | None:
+        """Where a command stream may start from this reading: the measured joints clamped into
+        their range (a stop can overshoot it a little, and a driver refuses any target outside
+        it), or None when a joint reads further out than the tolerance. Such a reading is no
+        arm's position (a corrupted frame, a faulty encoder) or an arm moved past its limits by
+        hand; either way it latches an emergency stop, whose commands come from the monitor's
+        own last command, never from the reading."""
+        lim = self.specs[arm].limits
+        q = measured.position_rad
+        tol = self.config.feedback_position_tolerance_rad
+        outside = ~np.isfinite(q) | (q < lim.position_min_rad - tol) | (q > lim.position_max_rad + tol)
+        if not outside.any():
+            return np.clip(q, lim.position_min_rad, lim.position_max_rad)
+        j = int(np.argmax(outside))
+        lo, hi = float(lim.position_min_rad[j]), float(lim.position_max_rad[j])
+        excess = float(max(lo - q[j], q[j] - hi)) if math.isfinite(q[j]) else math.inf
+        self.book.raise_fault(f"feedback_out_of_range:{arm}", SafetyEvent(
+            now_s, arm, SafetyEventKind.FEEDBACK_OUT_OF_RANGE, j, float(q[j]), tol,
+            f"joint {j} reads {q[j]:.4f} rad, {excess:.4f} rad outside its range [{lo:.4f}, {hi:.4f}] "
+            f"(tolerance {tol:g} rad): a faulty reading, or an arm moved past its limits (move it back by hand)",
+            StopCategory.ESTOP))  # fmt: skip
+        return None
 
     def _device_fault(self, arm: str, fault: DeviceFault, now_s: float) -> None:
         category = _SEVERITY.get(fault.severity)

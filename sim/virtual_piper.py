@@ -151,6 +151,7 @@ class VirtualPiper:
     * :meth:`set_driver_status`: OR fault bits into a motor's 0x261..0x266 B5, with matching
       temperatures or voltage; :meth:`set_gripper_status`: OR bits into 0x2A8 B6. These are
       reported only: the simulated motors keep working;
+    * :meth:`set_joint_reading`: report a fixed angle for one joint (a faulty encoder);
     * :meth:`clear_injections`: back to a healthy device.
 
     Args:
@@ -230,6 +231,7 @@ class VirtualPiper:
         self._forced_err_code = 0
         self._forced_driver: dict[int, tuple[int, float | None, float | None, float | None, float | None]] = {}
         self._forced_gripper = 0
+        self._forced_reading: dict[int, float] = {}  # joint index -> reported angle [rad]
 
     # -- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
@@ -405,6 +407,21 @@ class VirtualPiper:
         with self._lock:
             self._forced_gripper = bits
 
+    def set_joint_reading(self, motor: int, position_rad: float | None) -> None:
+        """Report ``position_rad`` as motor ``motor``'s (1..6) angle in 0x2A5..0x2A7 and
+        0x251..0x256 instead of the simulated one (a faulty encoder), or ``None`` to stop.
+        Reported only: the simulated joint keeps following its targets.
+
+        Raises:
+            ValueError: ``motor`` outside 1..6.
+        """
+        k = _motor("motor", motor) - 1
+        with self._lock:
+            if position_rad is None:
+                self._forced_reading.pop(k, None)
+            else:
+                self._forced_reading[k] = float(position_rad)
+
     def clear_injections(self) -> None:
         """Undo every injection: no drops, no corruption, not silent, nothing forced. (A quick
         stop or limit bits the device set itself stay until cleared the usual way.)"""
@@ -415,6 +432,7 @@ class VirtualPiper:
             self._forced_err_code = 0
             self._forced_driver.clear()
             self._forced_gripper = 0
+            self._forced_reading.clear()
 
     def _holding(self) -> bool:
         """The arm holds and ignores targets (lock held)."""
@@ -579,6 +597,7 @@ class VirtualPiper:
             ctrl, move, bits = self._ctrl_mode, self._move_mode, self._limit_bits
             own_estop, forced_status, forced_err = self._estop, self._forced_arm_status, self._forced_err_code
             forced_driver, forced_gripper = dict(self._forced_driver), self._forced_gripper
+            reported = [self._forced_reading.get(j, v) for j, v in enumerate(q)]
         if all_enabled and backend.lifecycle is ArmLifecycle.INACTIVE:
             backend.enable()
             setpoint = q[:]
@@ -609,12 +628,12 @@ class VirtualPiper:
         frames = [encode_status(ctrl, arm_status, move, 0, 1 if moving else 0, 0, bits << 8 | forced_err)]
         xyz, rpy = flange_pose(q)
         frames += encode_end_pose(xyz.tolist(), rpy.tolist())
-        frames += encode_joint_feedback(q)
+        frames += encode_joint_feedback(reported)
         flags = GripperFlag.HOMED | (GripperFlag.ENABLED if grip_on else 0) | forced_gripper
         frames.append(encode_gripper_feedback(state.gripper_position_m, 0.0, flags))
         qd, tau = state.velocity_rad_s.tolist(), state.effort_nm.tolist()
         for j in range(6):
-            frames.append(encode_high_speed(j + 1, qd[j], tau[j] / TORQUE_CONSTANT_NM_PER_A[j], rad_to_mdeg(q[j])))
+            frames.append(encode_high_speed(j + 1, qd[j], tau[j] / TORQUE_CONSTANT_NM_PER_A[j], rad_to_mdeg(reported[j])))
         if low_speed:
             for j in range(6):
                 own = DriverFlag.ENABLED if enabled[j] else 0

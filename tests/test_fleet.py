@@ -42,8 +42,9 @@ def _service_file(tmp_path: Path, name: str, policy: Path, data: Path) -> Path:
     cfg = yaml.safe_load((REPO / "config" / "service.yaml").read_text())
     robot = yaml.safe_load((REPO / "config" / "robots" / "piper.yaml").read_text())
     # Two 200 Hz services and the test share a 2-core host: the fault-suite bounds (tests/faults)
-    # instead of the product's 50 ms / 5 deadlines, or host stalls become stops nobody injected.
-    robot["safety"].update({"feedback_timeout_s": 0.1, "max_missed_deadlines": 60})
+    # instead of the product's 50 ms / 5 deadlines / 50 % feedback loss, or host stalls become
+    # stops nobody injected (a fresh-clone run saw feedback_loss:right fail the second task).
+    robot["safety"].update({"feedback_timeout_s": 0.1, "max_missed_deadlines": 60, "max_feedback_loss": 0.9})
     (tmp_path / f"robot-{name}.yaml").write_text(yaml.safe_dump(robot))
     cfg["robot_config"] = str(tmp_path / f"robot-{name}.yaml")
     cfg["zenoh"] = {"listen": [f"tcp/127.0.0.1:{_port()}"]}

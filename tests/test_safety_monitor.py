@@ -13,6 +13,7 @@ from drivers import ArmSpec, DeviceFault, FaultSeverity, GripperSpec, JointComma
 from safety import (
     EngageConfig,
     EngagementRefused,
+    ImplausibleFeedback,
     ResetRefused,
     SafetyConfig,
     SafetyEventKind,
@@ -267,6 +268,42 @@ def test_engaging_while_stopped_is_refused():
     _run(monitor, [[0, 0, 0]])
     with pytest.raises(EngagementRefused, match="ESTOP"):
         monitor.engage("left", _state(0.0), 0.0)
+
+
+def test_a_reading_out_of_range_latches_an_estop_and_nothing_is_anchored_on_it():
+    bad = _state(0.0, (0.2, 18.7, 0.0))  # joint 1: a corrupted frame, a failed encoder
+    idle = _monitor()  # range [-1, 1], tolerance 0.05 rad
+    with pytest.raises(EngagementRefused, match="joint 1 reads 18.7000 rad"):  # (ramp would anchor on it)
+        idle.engage("left", bad, 0.0)
+    assert idle.filters["left"].q_rad.tolist() == [0.0, 0.0, 0.0] and idle.book.category is StopCategory.ESTOP
+    monitor = _monitor()
+    t = _moving(monitor)
+    q_sent = monitor.filters["left"].q_rad.copy()
+    out = monitor.check({"left": bad}, {"left": _cmd([0.6, 0, 0], t + DT)}, t + DT)["left"]
+    fault = monitor.book.faults["feedback_out_of_range:left"]
+    assert fault.category is StopCategory.ESTOP and fault.event.joint == 1 and fault.event.value == pytest.approx(18.7)
+    assert "joint 1 reads 18.7000 rad, 17.7000 rad outside its range [-1.0000, 1.0000]" in fault.event.detail
+    # the stop continues from what was sent, not from the reading
+    assert np.abs(out.position_rad - q_sent).max() <= 2.0 * DT + 1e-9
+    with pytest.raises(ImplausibleFeedback, match="joint 1 reads 18.7000 rad"):
+        monitor.reset("left", bad, t + DT)
+    assert np.abs(monitor.filters["left"].q_rad - out.position_rad).max() < 1e-12  # not re-anchored
+    with pytest.raises(ResetRefused, match="feedback_out_of_range:left"):
+        monitor.reset_faults(t + DT)
+    monitor.check({"left": _state(t + 2 * DT, out.position_rad)}, {"left": _cmd([0.6, 0, 0], t + 2 * DT)}, t + 2 * DT)
+    monitor.reset_faults(t + 2 * DT)  # a sane reading again: the cause is gone
+    assert monitor.book.category is StopCategory.NONE
+
+
+def test_a_reading_just_past_the_range_anchors_inside_it():
+    """A stop can overshoot the range a little: the stream starts at its edge, which a driver
+    accepts, and no fault latches."""
+    monitor = _monitor()
+    monitor.reset("left", _state(0.0, (1.03, -1.01, 0.0)))
+    assert monitor.filters["left"].q_rad.tolist() == [1.0, -1.0, 0.0]
+    assert monitor.engage("left", _state(0.0, (1.04, -1.0, 0.6)), 0.0) is True  # ramps from the clamped reading
+    assert monitor.filters["left"].q_rad.tolist() == [1.0, -1.0, 0.6]
+    assert not monitor.book.faults
 
 
 class _Boom(Exception):

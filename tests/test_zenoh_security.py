@@ -168,7 +168,9 @@ def test_another_certificate_from_the_same_ca_is_denied_everything(secured):
         _put_poses(intruder, 10)
         assert _poses_counted(operator) == before  # its poses never reached the service
         status = _ask(operator, {"cmd": "status"})
-        assert status is not None and status["status"]["mode"] == "idle"  # and the e-stop did not happen
+        assert status is not None
+        # and the e-stop did not happen (a host stall can latch a loop-overrun stop of its own)
+        assert not any("estop_request" in line for line in status["status"]["safety"]["faults"]), status
     finally:
         intruder.close()
 

@@ -9,7 +9,8 @@ import pytest
 
 from drivers import ArmLifecycle
 from drivers.piper import ArmStatusCode, DriverFlag
-from safety import ResetRefused, StopCategory
+from controller.robot import build_runtime
+from safety import ImplausibleFeedback, ResetRefused, StopCategory
 
 from .conftest import moving
 
@@ -69,18 +70,57 @@ def test_ten_percent_frame_loss_is_tolerated_and_counted(make_rig):
 @pytest.mark.parametrize("mode", ["payload", "dlc", "random_id"])
 def test_corrupted_frames_are_rejected_counted_and_survived(make_rig, mode):
     rig = make_rig()
+    _teleop(rig, check_moving=False)  # engaged first: a stopped robot refuses to engage
     rig.runtime.virtual.devices["left"].inject(corrupt_fraction=0.05, corrupt_mode=mode, seed=2)
-    _teleop(rig, check_moving=False)
     rig.wait(1.5)
     counters = rig.runtime.arms["left"].counters
     assert counters.frames_rejected > 0  # seen, counted, not decoded
     state = rig.runtime.loop.states["left"]
     assert np.isfinite(state.position_rad).all() and (np.abs(state.position_rad) < 2 * np.pi).all()
-    # A corrupted payload that still decodes can carry an alarming status (the CAN CRC makes
-    # that a faulty node on a real bus): then the robot stops, for a reason it names.
+    # A corrupted payload that still decodes can carry an alarming status or a joint angle no
+    # arm can have (the CAN CRC makes that a faulty node on a real bus): then the robot stops,
+    # for a reason it names, from its own commands (a corrupted angle once became the anchor of
+    # an engagement ramp, and the driver refused the next command: the loop died).
     for fault in rig.runtime.monitor.book.faults.values():
-        assert fault.code.startswith("piper.") and fault.event.detail, fault
+        assert fault.code.startswith(("piper.", "feedback_out_of_range:left")) and fault.event.detail, fault
     rig.assert_nothing_unsafe_was_sent()  # and the loop survived it
+
+
+def test_a_joint_reading_out_of_its_range_is_an_estop_from_the_commands_sent(make_rig):
+    rig = make_rig()
+    _teleop(rig)
+    device = rig.runtime.virtual.devices["left"]
+    j5 = rig.runtime.robot.arm_specs["left"].limits.position_max_rad[4]
+    device.set_joint_reading(5, 18.7)  # J5's encoder fails: the arm is nowhere near 18.7 rad
+    assert rig.wait_until(lambda: _stopped_and_disabled(rig), 3.0)
+    monitor = rig.runtime.monitor
+    fault = monitor.book.faults["feedback_out_of_range:left"]
+    assert fault.category is StopCategory.ESTOP and fault.event.joint == 4 and "reads 18.7000 rad" in fault.event.detail
+    rig.wait(0.2)
+    assert rig.physics_speed("left", 0.1) < 1e-3
+    assert max(abs(s.q_rad["left"][4]) for s in rig.samples) < j5  # the stop never went after the reading
+    with pytest.raises(ResetRefused, match="feedback_out_of_range:left"):
+        rig.runtime.loop.reset_faults()
+    device.set_joint_reading(5, None)
+    assert rig.wait_until(lambda: not any(f.active for f in monitor.book.faults.values()), 2.0)
+    rig.runtime.loop.reset_faults()
+    assert monitor.book.category is StopCategory.NONE
+    assert all(a.lifecycle is ArmLifecycle.ACTIVE for a in rig.runtime.arms.values())
+    rig.assert_nothing_unsafe_was_sent()
+
+
+def test_an_arm_reading_out_of_its_range_at_start_is_not_commanded(robots, service, tmp_path):
+    svc = service.model_copy(update={"safety_log_dir": str(tmp_path / "safety")})
+    runtime = build_runtime(svc, robots["piper"], devices="virtual")
+    try:
+        runtime.virtual.devices["right"].set_joint_reading(2, -9.0)
+        with pytest.raises(ImplausibleFeedback, match=r"arm 'right': joint 1 reads -9.0000 rad"):
+            runtime.loop.start()
+        assert runtime.arms["right"].lifecycle is ArmLifecycle.INACTIVE  # enabled, then let go at once
+        assert runtime.arms["right"].counters.commands_written == 0
+        assert runtime.monitor.book.faults["feedback_out_of_range:right"].category is StopCategory.ESTOP
+    finally:
+        runtime.close()
 
 
 @pytest.mark.parametrize(
