@@ -145,6 +145,9 @@ class SafetyMonitor:
         self._ramp_start: dict[str, float] = {name: -math.inf for name in specs}
         self._scale: dict[str, float] = {name: 1.0 for name in specs}
         self._max_step = {name: spec.limits.velocity_max_rad_s * dt_s for name, spec in specs.items()}
+        tol = self.config.feedback_position_tolerance_rad
+        self._believable = {name: (spec.limits.position_min_rad - tol, spec.limits.position_max_rad + tol)
+                            for name, spec in specs.items()}  # fmt: skip
         self._limited: dict[str, bool] = {name: False for name in specs}
         self._episodes: set[tuple[str, SafetyEventKind]] = set()
         self._warned: dict[str, set[str]] = {name: set() for name in specs}
@@ -296,7 +299,7 @@ class SafetyMonitor:
         book.begin_tick()
         for arm, state in states.items():
             self._watch_feedback(arm, state, now_s)
-            self._anchor(arm, state, now_s)  # judged every tick, anchored on only when asked
+            self._believe(arm, state, now_s)  # every tick; a stream is anchored on a reading only when asked
             for fault in (device_faults or {}).get(arm, ()):
                 self._device_fault(arm, fault, now_s)
             for (err_arm, operation), detail in self._driver_errors.items():
@@ -482,25 +485,32 @@ class SafetyMonitor:
     def _anchor(self, arm: str, measured: JointState, now_s: float) -> np.ndarray | None:
         """Where a command stream may start from this reading: the measured joints clamped into
         their range (a stop can overshoot it a little, and a driver refuses any target outside
-        it), or None when a joint reads further out than the tolerance. Such a reading is no
-        arm's position (a corrupted frame, a faulty encoder) or an arm moved past its limits by
-        hand; either way it latches an emergency stop, whose commands come from the monitor's
-        own last command, never from the reading."""
+        it), or None for a reading :meth:`_believe` rejects."""
+        if not self._believe(arm, measured, now_s):
+            return None
         lim = self.specs[arm].limits
+        return np.clip(measured.position_rad, lim.position_min_rad, lim.position_max_rad)
+
+    def _believe(self, arm: str, measured: JointState, now_s: float) -> bool:
+        """Whether every joint reads within its range plus the tolerance. A reading further out
+        is no arm's position (a corrupted frame, a faulty encoder) or an arm moved past its
+        limits by hand; either way it latches an emergency stop, whose commands come from the
+        monitor's own last command, never from the reading."""
         q = measured.position_rad
+        lo, hi = self._believable[arm]
+        if (q >= lo).all() and (q <= hi).all():  # (NaN compares False)
+            return True
+        lim = self.specs[arm].limits
         tol = self.config.feedback_position_tolerance_rad
-        outside = ~np.isfinite(q) | (q < lim.position_min_rad - tol) | (q > lim.position_max_rad + tol)
-        if not outside.any():
-            return np.clip(q, lim.position_min_rad, lim.position_max_rad)
-        j = int(np.argmax(outside))
-        lo, hi = float(lim.position_min_rad[j]), float(lim.position_max_rad[j])
-        excess = float(max(lo - q[j], q[j] - hi)) if math.isfinite(q[j]) else math.inf
+        j = int(np.argmax(~((q >= lo) & (q <= hi))))
+        lo_j, hi_j = float(lim.position_min_rad[j]), float(lim.position_max_rad[j])
+        excess = float(max(lo_j - q[j], q[j] - hi_j)) if math.isfinite(q[j]) else math.inf
         self.book.raise_fault(f"feedback_out_of_range:{arm}", SafetyEvent(
             now_s, arm, SafetyEventKind.FEEDBACK_OUT_OF_RANGE, j, float(q[j]), tol,
-            f"joint {j} reads {q[j]:.4f} rad, {excess:.4f} rad outside its range [{lo:.4f}, {hi:.4f}] "
+            f"joint {j} reads {q[j]:.4f} rad, {excess:.4f} rad outside its range [{lo_j:.4f}, {hi_j:.4f}] "
             f"(tolerance {tol:g} rad): a faulty reading, or an arm moved past its limits (move it back by hand)",
             StopCategory.ESTOP))  # fmt: skip
-        return None
+        return False
 
     def _device_fault(self, arm: str, fault: DeviceFault, now_s: float) -> None:
         category = _SEVERITY.get(fault.severity)
