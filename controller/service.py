@@ -182,7 +182,20 @@ class RobotService:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
         """Start the loop (arms enabled, holding), open zenoh and declare the interface; then
-        tell systemd READY."""
+        tell systemd READY. When a step fails (a taken name, an arm that does not answer or
+        reads out of its range) everything started so far is let go, arms disabled and closed,
+        before the error is raised.
+        """
+        try:
+            self._start()
+        except BaseException:
+            try:
+                self.stop(settle_s=0.0)
+            except Exception:  # noqa: BLE001 - the start error is the one to report
+                _log.exception("adaptor serve: cleaning up after a failed start failed too")
+            raise
+
+    def _start(self) -> None:
         # zenoh first: opening a session holds the interpreter for a few hundred ms, which a
         # running loop would count as missed deadlines (a protective stop).
         self._session = open_session(self.config.zenoh, self.base_dir)

@@ -67,6 +67,25 @@ def served(robots, service, tmp_path):
     node.stop()
 
 
+def test_a_start_that_fails_lets_go_of_what_it_started(robots, service, tmp_path):
+    """The right arm reads out of its range at start-up: the error names it, and the left arm
+    (already enabled), the zenoh session and the devices are let go before it is raised."""
+    from drivers import ArmLifecycle
+    from safety import ImplausibleFeedback
+
+    svc = service.model_copy(update={
+        "zenoh": service.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{_port()}"]}),
+        "storage": service.storage.model_copy(update={"data_dir": str(tmp_path / "data")}),
+        "safety_log_dir": str(tmp_path / "safety"),
+    })  # fmt: skip
+    node = RobotService(svc, robots["piper"], devices="virtual")
+    node.runtime.virtual.devices["right"].set_joint_reading(2, -9.0)
+    with pytest.raises(ImplausibleFeedback, match="arm 'right': joint 1 reads -9.0000 rad"):
+        node.start()
+    assert node._session is None  # zenoh closed
+    assert all(arm.lifecycle is not ArmLifecycle.ACTIVE for arm in node.runtime.arms.values())
+    assert not node.runtime.virtual.devices["left"].motors_enabled[0]  # the left arm's motors are off
+
 def _ask(session: zenoh.Session, request: object, raw: bytes | None = None) -> dict:
     payload = raw if raw is not None else json.dumps(request).encode()
     for reply in session.get("adaptor/piper/command", payload=payload, timeout=5.0):
