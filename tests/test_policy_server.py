@@ -51,6 +51,9 @@ def test_inference_and_metadata_round_trip(sessions):
     server_s, client_s = sessions
     server = PolicyServer(server_s, "test", _chunk, {"horizon": 50, "action_dim": 14})
     policy = RemotePolicy(client_s, "test", timeout_s=5.0)
+    # as a client does: the server's queryables reach a just-connected session after a moment
+    # (a loaded host once took longer than the first request)
+    assert policy.wait_for_server() == {"horizon": 50, "action_dim": 14}
     state = np.linspace(0.0, 1.3, 14)
     actions = policy({"state": state})
     np.testing.assert_allclose(actions, _chunk({"state": state}))
@@ -64,6 +67,7 @@ def test_a_bad_request_gets_an_error_reply_and_the_server_goes_on(sessions):
     server_s, client_s = sessions
     server = PolicyServer(server_s, "test", _chunk, {})
     policy = RemotePolicy(client_s, "test", timeout_s=5.0)
+    policy.wait_for_server()
     with pytest.raises(RemotePolicyError, match=r"state must have shape \(14,\)"):
         policy({"state": np.zeros(3)})
     with pytest.raises(RemotePolicyError, match="KeyError"):
