@@ -412,7 +412,7 @@ class ControlLoop:
         faults = {name: arm.device_faults() for name, arm in self.arms.items()}
         safe = monitor.check(states, requested, now_s, faults)
         stopped = monitor.book.category >= StopCategory.PROTECTIVE_STOP
-        self.commands = {}  # this tick's: a disabled arm has none
+        commands: dict[str, JointCommand] = {}  # this tick's: a disabled arm has none
         for name, command in safe.items():
             try:
                 self.arms[name].write(command, now_s)
@@ -420,7 +420,7 @@ class ControlLoop:
             except (DriverError, LimitViolation) as err:  # a refused command is no loop crash: it stops the robot
                 self.driver_errors += 1
                 monitor.driver_error(name, err, "write")
-            self.commands[name] = command
+            commands[name] = command
             wanted = requested[name]
             if stopped or not np.array_equal(command.position_rad, wanted.position_rad):
                 # What was sent is the truth: teleop's trajectory continues from it.
@@ -429,6 +429,7 @@ class ControlLoop:
                     channel.disengage()
                 f = monitor.filters[name]
                 channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)
+        self.commands = commands  # published whole: another thread never sees a tick's half
         for name, arm in self.arms.items():
             if monitor.should_disable(name):
                 try:
