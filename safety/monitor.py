@@ -4,9 +4,10 @@ Per tick (:meth:`SafetyMonitor.check`), for the whole robot:
 
 1. **Watchdogs and device reports** — arm feedback older than ``feedback_timeout_s`` or too much
    of it missing, a measured joint outside its range by more than
-   ``feedback_position_tolerance_rad`` (never believed: no stream is anchored on it), a driver error, a device-reported fault (:class:`drivers.DeviceFault`), a loop
-   overrun streak or an explicit e-stop request raise a latched :class:`~safety.events.Fault`
-   with its stop category (table in the README, "Safety").
+   ``feedback_position_tolerance_rad`` (never believed: no stream is anchored on it), a driver
+   error, a device-reported fault (:class:`drivers.DeviceFault`), a loop overrun streak or an
+   explicit e-stop request raise a latched :class:`~safety.events.Fault` with its stop category
+   (table in the README, "Safety").
 2. **Stops** — while a fault calls for PROTECTIVE_STOP or ESTOP, every arm's command is the
    jerk-limited fastest stop from its last command (:meth:`JointLimitFilter.stop_step`), then a
    hold; an ESTOP then asks the loop to disable the arms through their drivers.
@@ -188,8 +189,6 @@ class SafetyMonitor:
                 (nothing is anchored; the emergency stop latches).
         """
         anchor = self._anchor(arm, measured, measured.stamp_s if now_s is None else now_s)
-        if anchor is None:
-            raise ImplausibleFeedback(f"arm {arm!r}: {self.book.faults[f'feedback_out_of_range:{arm}'].event.detail}")
         self._watch_from[arm] = measured.stamp_s if now_s is None else now_s
         self._fresh[arm].clear()
         self._updates_seen[arm] = -1
@@ -242,9 +241,10 @@ class SafetyMonitor:
         """
         if self.book.category >= StopCategory.PROTECTIVE_STOP:
             raise EngagementRefused(f"arm {arm!r}: the robot is stopped ({self.book.category.name}); reset first")
-        anchor = self._anchor(arm, measured, now_s)
-        if anchor is None:
-            raise EngagementRefused(f"arm {arm!r}: {self.book.faults[f'feedback_out_of_range:{arm}'].event.detail}")
+        try:
+            anchor = self._anchor(arm, measured, now_s)
+        except ImplausibleFeedback as err:
+            raise EngagementRefused(str(err)) from err
         cfg = self.config.engage
         reference = self.filters[arm].q_rad if target_rad is None else np.asarray(target_rad, dtype=float)
         diff = np.abs(reference - measured.position_rad)
@@ -299,7 +299,7 @@ class SafetyMonitor:
         book.begin_tick()
         for arm, state in states.items():
             self._watch_feedback(arm, state, now_s)
-            self._believe(arm, state, now_s)  # every tick; a stream is anchored on a reading only when asked
+            self._disbelief(arm, state, now_s)  # every tick; a stream is anchored on a reading only when asked
             for fault in (device_faults or {}).get(arm, ()):
                 self._device_fault(arm, fault, now_s)
             for (err_arm, operation), detail in self._driver_errors.items():
@@ -482,35 +482,39 @@ class SafetyMonitor:
                     f"{loss:.0%} of the expected feedback missing over {cfg.feedback_window_s:g} s",
                     StopCategory.ESTOP))
 
-    def _anchor(self, arm: str, measured: JointState, now_s: float) -> np.ndarray | None:
+    def _anchor(self, arm: str, measured: JointState, now_s: float) -> np.ndarray:
         """Where a command stream may start from this reading: the measured joints clamped into
         their range (a stop can overshoot it a little, and a driver refuses any target outside
-        it), or None for a reading :meth:`_believe` rejects."""
-        if not self._believe(arm, measured, now_s):
-            return None
+        it).
+
+        Raises:
+            ImplausibleFeedback: :meth:`_disbelief` rejects the reading (the message says why).
+        """
+        problem = self._disbelief(arm, measured, now_s)
+        if problem is not None:
+            raise ImplausibleFeedback(f"arm {arm!r}: {problem}")
         lim = self.specs[arm].limits
         return np.clip(measured.position_rad, lim.position_min_rad, lim.position_max_rad)
 
-    def _believe(self, arm: str, measured: JointState, now_s: float) -> bool:
-        """Whether every joint reads within its range plus the tolerance. A reading further out
-        is no arm's position (a corrupted frame, a faulty encoder) or an arm moved past its
-        limits by hand; either way it latches an emergency stop, whose commands come from the
-        monitor's own last command, never from the reading."""
+    def _disbelief(self, arm: str, measured: JointState, now_s: float) -> str | None:
+        """Why this reading is not believed (None: every joint reads within its range plus the
+        tolerance). A reading further out is no arm's position (a corrupted frame, a faulty
+        encoder) or an arm moved past its limits by hand; either way it latches an emergency
+        stop, whose commands come from the monitor's own last command, never from the reading."""
         q = measured.position_rad
         lo, hi = self._believable[arm]
         if (q >= lo).all() and (q <= hi).all():  # (NaN compares False)
-            return True
+            return None
         lim = self.specs[arm].limits
         tol = self.config.feedback_position_tolerance_rad
         j = int(np.argmax(~((q >= lo) & (q <= hi))))
         lo_j, hi_j = float(lim.position_min_rad[j]), float(lim.position_max_rad[j])
         excess = float(max(lo_j - q[j], q[j] - hi_j)) if math.isfinite(q[j]) else math.inf
+        detail = (f"joint {j} reads {q[j]:.4f} rad, {excess:.4f} rad outside its range [{lo_j:.4f}, {hi_j:.4f}] "
+                  f"(tolerance {tol:g} rad): a faulty reading, or an arm moved past its limits (move it back by hand)")
         self.book.raise_fault(f"feedback_out_of_range:{arm}", SafetyEvent(
-            now_s, arm, SafetyEventKind.FEEDBACK_OUT_OF_RANGE, j, float(q[j]), tol,
-            f"joint {j} reads {q[j]:.4f} rad, {excess:.4f} rad outside its range [{lo_j:.4f}, {hi_j:.4f}] "
-            f"(tolerance {tol:g} rad): a faulty reading, or an arm moved past its limits (move it back by hand)",
-            StopCategory.ESTOP))  # fmt: skip
-        return False
+            now_s, arm, SafetyEventKind.FEEDBACK_OUT_OF_RANGE, j, float(q[j]), tol, detail, StopCategory.ESTOP))
+        return detail
 
     def _device_fault(self, arm: str, fault: DeviceFault, now_s: float) -> None:
         category = _SEVERITY.get(fault.severity)

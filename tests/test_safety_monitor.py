@@ -287,6 +287,8 @@ def test_a_reading_out_of_range_latches_an_estop_and_nothing_is_anchored_on_it()
     assert np.abs(out.position_rad - q_sent).max() <= 2.0 * DT + 1e-9
     with pytest.raises(ImplausibleFeedback, match="joint 1 reads 18.7000 rad"):
         monitor.reset("left", bad, t + DT)
+    with pytest.raises(ImplausibleFeedback, match="joint 2 reads -3.0000 rad"):  # this reading's, not the latched one's
+        monitor.reset("left", _state(t + DT, (0.2, 0.0, -3.0)), t + DT)
     assert np.abs(monitor.filters["left"].q_rad - out.position_rad).max() < 1e-12  # not re-anchored
     with pytest.raises(ResetRefused, match="feedback_out_of_range:left"):
         monitor.reset_faults(t + DT)
