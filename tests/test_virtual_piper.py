@@ -11,6 +11,7 @@ full-speed approach; 0.13 rad in this test's schedule).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -33,7 +34,7 @@ def robot() -> LoadedRobot:
     return load_robot_config(CONFIG)
 
 
-def _approach(home: np.ndarray) -> tuple[callable, np.ndarray]:
+def _approach(home: np.ndarray) -> tuple[Callable[[float], np.ndarray], np.ndarray]:
     """J1 at full speed, then braking at the acceleration limit to a stop: (target(t), end)."""
     brake_s = SPEED_RAD_S / BRAKE_RAD_S2
     end = home.copy()
