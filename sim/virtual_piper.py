@@ -579,11 +579,12 @@ class VirtualPiper:
         dt = min(max(now_s - last, 0.0), MAX_CATCH_UP_S)
         self._last_tick_s = now_s
         low_speed = self._ticks % self.low_speed_every == 0
-        self._setpoint, self._estop_applied = self._step(now_s, dt, self._setpoint, self._estop_applied, low_speed)
+        self._step(now_s, dt, low_speed)
         self._ticks += 1
 
-    def _step(self, now: float, dt: float, setpoint, estop_applied: bool, low_speed: bool):  # noqa: ANN001, ANN202
+    def _step(self, now: float, dt: float, low_speed: bool) -> None:
         backend = self.backend
+        setpoint, estop_applied = self._setpoint, self._estop_applied
         state = backend.read(now)
         q = state.position_rad.tolist()
         with self._lock:
@@ -648,7 +649,7 @@ class VirtualPiper:
                 ))  # fmt: skip
         n_feedback = len(frames)
         self._send(frames + due, n_feedback)
-        return setpoint, estop_applied
+        self._setpoint, self._estop_applied = setpoint, estop_applied
 
     def _trail_velocity(self, now: float, setpoint: list[float]) -> list[float]:
         """The setpoint's velocity over the last period or more [rad/s], the servo's feed-forward.
