@@ -1,11 +1,12 @@
 """Teleop latency through the service: a zenoh pose publish to the first CAN frame out.
 
-    python bench/latency.py [--seconds 15] [--devices virtual|external]
+    python bench/latency.py [--seconds 15] [--rate-hz 72] [--devices virtual|external]
 
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
 python-can ``virtual`` channels; ``--devices external``: an ``adaptor sim`` process) with the
 product's safety defaults. The operator is its own process, as a headset PC is: a zenoh peer on
-127.0.0.1 streaming PoseStamped (CDR) for the left arm at 60 Hz with the deadman held. Per pose:
+127.0.0.1 streaming PoseStamped (CDR) for the left arm at 72 Hz (a Quest's display rate;
+``--rate-hz``) with the deadman held. Per pose:
 
 * ``pose -> bus``: operator ``put`` -> the first joint-target frame (0x155) the driver hands to
   the arm's CAN bus (python-can ``send``) in the tick that drained the pose from zenoh's queue.
@@ -15,8 +16,16 @@ product's safety defaults. The operator is its own process, as a headset PC is: 
   in the service's process, i.e. what a callback-fed service would start from before its
   tick. Both clocks are ``perf_counter`` (CLOCK_MONOTONIC, shared by every process).
 
+Why 72 Hz and not 60: both processes sleep on the same CLOCK_MONOTONIC, so the operator's
+phase against the loop's 5 ms ticks never drifts. At 60 Hz (16.67 ms = 3 1/3 periods) poses land
+at only three phases of the tick, fixed at random when the run starts, and the p99 then measures
+that draw (5.0-5.7 ms across four runs of one quiet hour). At 72 Hz (13.89 ms = 2 7/9 periods)
+they land at nine phases 0.56 ms apart, which cover the whole period as a free-running headset's
+poses do.
+
 Writes bench/results/latency.json: pose_to_bus_ms_p50, pose_to_bus_ms_p99, control_period_ms,
-zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms), and the
+zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms),
+operator_rate_hz, and the
 split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
 and drain_to_bus_ms_* (the tick's compute up to the frame).
 """
@@ -72,9 +81,9 @@ def _start_sim(robot: str, virtual: VirtualDevicesConfig) -> subprocess.Popen:
     raise SystemExit("bench/latency.py: adaptor sim did not start:\n" + "".join(lines))
 
 
-def _operator(op_port: int, seconds: float, prefix: str) -> None:
+def _operator(op_port: int, seconds: float, prefix: str, rate_hz: float) -> None:
     """The operator (``--operator``): its own process, as a headset PC is. Streams the left hand
-    at 60 Hz with the deadman held once told to go, then prints its put times (perf_counter:
+    at ``rate_hz`` with the deadman held once told to go, then prints its put times (perf_counter:
     CLOCK_MONOTONIC, one clock for every process on the machine)."""
     session = zenoh.open(peer_config(listen=[f"tcp/127.0.0.1:{op_port}"]))
     pose_pub = session.declare_publisher(f"{prefix}/teleop/left/pose")
@@ -92,7 +101,7 @@ def _operator(op_port: int, seconds: float, prefix: str) -> None:
         puts.append(time.perf_counter())
         pose_pub.put(payload)
         k += 1
-        time.sleep(max(0.0, t0 + k / 60.0 - time.monotonic()))
+        time.sleep(max(0.0, t0 + k / rate_hz - time.monotonic()))
     time.sleep(0.3)
     pose_pub.undeclare()
     joy_pub.undeclare()
@@ -100,7 +109,7 @@ def _operator(op_port: int, seconds: float, prefix: str) -> None:
     print(json.dumps(puts), flush=True)
 
 
-def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -> dict[str, float]:
+def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0) -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
     if stagger is not None:
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"stagger_input": stagger})})
@@ -122,7 +131,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
         sim = _start_sim(robot.config.robot, service.virtual)
     prefix = f"adaptor/{service.name or robot.config.robot}"
     operator = subprocess.Popen([sys.executable, __file__, "--operator", str(op_port), "--seconds", str(seconds),
-                                 "--prefix", prefix], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 "--prefix", prefix, "--rate-hz", str(rate_hz)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 text=True)  # fmt: skip
     assert operator.stdin is not None and operator.stdout is not None
     if "ready" not in operator.stdout.readline():
@@ -174,7 +183,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
 
     n = min(len(puts), len(hops))
     hop = (np.array(hops[:n]) - np.array(puts[:n])) * 1e3
-    # The loop drains poses in the order they were put (none is lost at 60 Hz): pose i left
+    # The loop drains poses in the order they were put (none is lost at 72 Hz): pose i left
     # the inbox in the first drain whose running count passes i; its frame is the first 0x155
     # sent after that drain.
     drained = np.cumsum([c for _, c in drains])
@@ -195,7 +204,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
     period_ms = node.loop.period_s * 1e3
     return {
         "pose_to_bus_ms_p50": float(np.percentile(lat_a, 50)), "pose_to_bus_ms_p99": float(np.percentile(lat_a, 99)),
-        "control_period_ms": period_ms, "target_ms": period_ms + 0.5, "devices": devices,
+        "control_period_ms": period_ms, "target_ms": period_ms + 0.5, "devices": devices, "operator_rate_hz": rate_hz,
         "zenoh_hop_ms_p50": float(np.percentile(hop, 50)), "zenoh_hop_ms_p99": float(np.percentile(hop, 99)),
         "put_to_drain_ms_p50": float(np.percentile(waits, 50)), "put_to_drain_ms_p99": float(np.percentile(waits, 99)),
         "drain_to_bus_ms_p50": float(np.percentile(computes, 50)), "drain_to_bus_ms_p99": float(np.percentile(computes, 99)),
@@ -209,6 +218,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual") -
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=15.0)
+    parser.add_argument("--rate-hz", type=float, default=72.0, help="the operator's pose rate")
     parser.add_argument("--stagger", choices=("on", "off"), help="override service.yaml's loop.stagger_input")
     parser.add_argument("--devices", choices=("virtual", "external"), default="virtual",
                         help="virtual: devices in the service process; external: an adaptor sim process")
@@ -217,12 +227,14 @@ def main() -> None:
     parser.add_argument("--prefix", default="adaptor/piper", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.operator is not None:
-        _operator(args.operator, args.seconds, args.prefix)
+        _operator(args.operator, args.seconds, args.prefix, args.rate_hz)
         return
     if args.switch_interval_ms is not None:
         sys.setswitchinterval(args.switch_interval_ms / 1e3)
-    r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices)
-    print(f"Teleop latency through adaptor serve: PIPER, virtual CAN, zenoh on 127.0.0.1, 60 Hz poses, "
+    if not args.rate_hz > 0:
+        parser.error(f"--rate-hz must be > 0, got {args.rate_hz}")
+    r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices, args.rate_hz)
+    print(f"Teleop latency through adaptor serve: PIPER, virtual CAN, zenoh on 127.0.0.1, {args.rate_hz:g} Hz poses, "
           f"devices {args.devices}, {args.seconds:g} s ({platform.machine()}, Python {platform.python_version()})")  # fmt: skip
     print(f"{'stage':44s}{'median ms':>10s}{'p99 ms':>10s}")
     print(f"{'zenoh hop (put -> a callback in this process)':44s}{r['zenoh_hop_ms_p50']:10.3f}{r['zenoh_hop_ms_p99']:10.3f}")

@@ -42,7 +42,7 @@ __all__ = [
     "S_Q", "S_V_FD", "S_A_FD", "S_V", "S_A", "N_STATE",
     "MODE_TRACK", "MODE_STOP",
     "R_POSITION", "R_VELOCITY", "R_ACCELERATION", "R_JERK", "R_NON_FINITE", "R_SETTLING",
-    "accel_star", "brake_accel", "brake_extent", "limit_filter_step", "state_viable",
+    "accel_star", "brake_accel", "brake_extent", "limit_filter_step", "lookahead_rest", "state_viable",
 ]  # fmt: skip
 
 # Rows of the (N_PARAMS, n) parameter array.
@@ -448,3 +448,34 @@ def state_viable(state: np.ndarray, params: np.ndarray, dt_s: float, tol: float,
         ramp = dt_s * _ramp_sum(a, u)
         v_ok = v + max(ramp, 0.0) <= v_lim and v + min(ramp, 0.0) >= -v_lim and abs(a) <= a_max * (1.0 + tol)
         out[j] = done and inside and v_peak <= v_lim and v_ok
+
+
+@njit(cache=True)
+def lookahead_rest(
+    q_now: np.ndarray, q_request: np.ndarray, v: np.ndarray, a: np.ndarray, max_step: np.ndarray,
+    a_max: np.ndarray, j_max: np.ndarray, dt_s: float, out: np.ndarray,
+) -> None:
+    """Per joint, where the arm comes to rest if it takes one step towards ``q_request`` and
+    then brakes (``SafetyMonitor._lookahead``; all (n,) arrays, rad and s). Written into ``out``.
+
+    The step is at most ``max_step`` and at most the speed reachable next tick,
+    ``(|v| + a_max dt) dt``. Braking from the step's speed ``w``: while still accelerating
+    towards the request (``a`` along the step), the acceleration ramps down to 0 first
+    (``t1 = a / j``, adding ``a^2 / 2j`` of speed), then ``w1^2 / 2A + w1 A / 2J``."""
+    for j in range(q_now.shape[0]):
+        reach = min(max_step[j], (abs(v[j]) + a_max[j] * dt_s) * dt_s)
+        step = min(max(q_request[j] - q_now[j], -reach), reach)
+        if step > 0.0:
+            direction = 1.0
+        elif step < 0.0:
+            direction = -1.0
+        else:
+            out[j] = q_now[j] + step
+            continue
+        w = abs(step) / dt_s
+        acc = max(a[j] * direction, 0.0)
+        t1 = acc / j_max[j]
+        d1 = w * t1 + 0.5 * acc * t1 * t1 - j_max[j] * t1**3 / 6.0
+        w1 = w + acc * acc / (2.0 * j_max[j])
+        brake = d1 + w1 * w1 / (2.0 * a_max[j]) + w1 * a_max[j] / (2.0 * j_max[j])
+        out[j] = q_now[j] + step + direction * brake

@@ -38,6 +38,7 @@ from drivers import AdaptorError, ArmSpec, DeviceFault, FaultSeverity, JointComm
 from .config import SafetyConfig
 from .events import Fault, FaultBook, ResetRefused, SafetyEvent, SafetyEventKind, StopCategory
 from .limits import FilterReason, JointLimitFilter
+from .limits_kernels import lookahead_rest
 
 __all__ = ["ArmSafety", "EngagementRefused", "ImplausibleFeedback", "SafetyMonitor", "SafetyStatus", "ScaleProvider"]
 
@@ -165,6 +166,16 @@ class SafetyMonitor:
         self._missed_streak = 0
         self._driver_errors: dict[tuple[str, str], str] = {}
         self.ticks = 0
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile/load the look-ahead kernel now, for a command's read-only positions and a
+        writable array (numba specialises on both), not in the first tick."""
+        for arm, f in self.filters.items():
+            frozen = f.q_rad
+            frozen.flags.writeable = False
+            self._lookahead(arm, f.q_rad, frozen)
+            self._lookahead(arm, f.q_rad, f.q_rad)
 
     # -- compatibility views ---------------------------------------------------------------
     @property
@@ -384,21 +395,10 @@ class SafetyMonitor:
         """
         lim = self.specs[arm].limits
         f = self.filters[arm]
-        # The speed it can have next tick: towards the request, but never more than the
-        # acceleration limit allows from the speed it has now.
-        reach = np.minimum(self._max_step[arm], (np.abs(f.v_rad_s) + lim.acceleration_max_rad_s2 * self.dt_s) * self.dt_s)
-        step = np.clip(q_request - q_now, -reach, reach)
-        direction = np.sign(step)
-        v = np.abs(step) / self.dt_s
-        a_max, j_max = lim.acceleration_max_rad_s2, lim.jerk_max_rad_s3
-        # Still accelerating towards it: first the acceleration ramps down to 0 (t1 = a / j),
-        # adding a^2 / 2j of speed on the way; then the braking from rest acceleration.
-        a = np.maximum(f.a_rad_s2 * direction, 0.0)
-        t1 = a / j_max
-        d1 = v * t1 + 0.5 * a * t1 * t1 - j_max * t1**3 / 6.0
-        v1 = v + a * a / (2.0 * j_max)
-        brake = d1 + v1 * v1 / (2.0 * a_max) + v1 * a_max / (2.0 * j_max)
-        return q_now + step + direction * brake
+        out = np.empty_like(q_now)
+        lookahead_rest(q_now, q_request, f.v_rad_s, f.a_rad_s2, self._max_step[arm], lim.acceleration_max_rad_s2,
+                       lim.jerk_max_rad_s3, self.dt_s, out)  # fmt: skip
+        return out
 
     def _ramp(self, arm: str, now_s: float) -> float:
         if now_s >= self._ramp_until[arm]:

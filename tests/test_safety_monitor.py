@@ -320,3 +320,41 @@ def test_a_write_that_fails_is_an_estop_even_when_reads_work():
     _run(monitor, [[0, 0, 0]], t0=0.02)
     fault = monitor.book.faults["driver_error:left:write"]
     assert fault.category is StopCategory.ESTOP and "write failed: _Boom: bus down" in fault.event.detail
+
+
+def _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, dt):
+    """The look-ahead in closed form, as numpy: one step towards the request at the speed the
+    arm can have next tick, then the jerk-limited braking distance from it."""
+    reach = np.minimum(max_step, (np.abs(v) + a_max * dt) * dt)
+    step = np.clip(q_request - q_now, -reach, reach)
+    direction = np.sign(step)
+    w = np.abs(step) / dt
+    acc = np.maximum(a * direction, 0.0)
+    t1 = acc / j_max
+    d1 = w * t1 + 0.5 * acc * t1 * t1 - j_max * t1**3 / 6.0
+    w1 = w + acc * acc / (2.0 * j_max)
+    return q_now + step + direction * (d1 + w1 * w1 / (2.0 * a_max) + w1 * a_max / (2.0 * j_max))
+
+
+def test_the_look_ahead_is_the_rest_point_after_one_step_and_a_jerk_limited_brake():
+    from safety.limits_kernels import lookahead_rest
+
+    rng = np.random.default_rng(7)
+    n = 7
+    a_max, j_max = rng.uniform(2.0, 20.0, n), rng.uniform(50.0, 3000.0, n)
+    max_step = rng.uniform(1.0, 3.0, n) * DT
+    out = np.empty(n)
+    for _ in range(500):
+        q_now = rng.uniform(-2.0, 2.0, n)
+        q_request = q_now + rng.choice([0.0, 1e-4, 0.01, 1.0], n) * rng.choice([-1.0, 1.0], n)
+        v, a = rng.uniform(-3.0, 3.0, n), rng.uniform(-20.0, 20.0, n)
+        lookahead_rest(q_now, q_request, v, a, max_step, a_max, j_max, DT, out)
+        np.testing.assert_allclose(out, _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, DT),
+                                   rtol=0, atol=1e-12)  # fmt: skip
+    # A request where the arm stands is judged where it stands; a step further out brakes further.
+    lookahead_rest(q_now, q_now, v, a, max_step, a_max, j_max, DT, out)
+    np.testing.assert_array_equal(out, q_now)
+    monitor = _monitor()
+    near = monitor._lookahead("left", np.zeros(3), np.full(3, 0.0002))  # within a step from rest
+    far = monitor._lookahead("left", np.zeros(3), np.full(3, 1.0))
+    assert np.all(0.0002 < near) and np.all(near < far)
