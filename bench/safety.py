@@ -4,9 +4,10 @@
 
 1. **Monitor cost.** Bimanual teleop, lock-step with the MuJoCo physics (``build_runtime(...,
    realtime=False)``, in-process arms): two simulated operators (expert preset, 72 Hz, jittered)
-   draw squares with both hands, as bench/loop.py does. ``SafetyMonitor.check`` (both arms:
-   watchdogs, lookahead, singularity, proximity between and within the arms, workspace where a
-   robot configures one, the P/V/A/J limit filter, events) is timed per tick as the loop calls it.
+   draw squares with both hands, as bench/loop.py does. The monitor (both arms: watchdogs,
+   lookahead, singularity, proximity between and within the arms, workspace where a robot
+   configures one, the P/V/A/J limit filter, events) is timed per tick as the loop calls it:
+   ``SafetyMonitor.observe`` after the reads plus ``SafetyMonitor.limit`` before the writes.
    A second run with the same seeds times its parts: ``filters[arm].step`` and ``_lookahead``
    (per arm per call), each scale provider's ``scales`` (both arms per call), and the rest
    (check minus its parts, per tick; the part medians need not add up to the total's).
@@ -137,7 +138,7 @@ def _wrap(owner: object, name: str, sink: list[float], tick_sum: list[float]) ->
 
 
 def monitor_cost(robot: str, seconds: float, parts: bool) -> tuple[dict[str, list[float]], dict[str, int]]:
-    """Per-call times [s] of ``monitor.check`` (and the naive clip, or the parts) over a teleop
+    """Per-tick times [s] of the monitor (and the naive clip, or the parts) over a teleop
     run, and the safety events the run raised (kind -> count)."""
     runtime = _runtime(robot)
     loop, monitor = runtime.loop, runtime.monitor
@@ -153,18 +154,26 @@ def monitor_cost(robot: str, seconds: float, parts: bool) -> tuple[dict[str, lis
                 label = type(p).__name__.removesuffix("Scale").lower()
                 _wrap(p, "scales", series[f"{label} (both arms)"], in_parts)
             _wrap(monitor, "_lookahead", series["lookahead (one arm)"], in_parts)
-        check = monitor.check
+        # The loop calls the monitor twice a tick: observe (the watchdogs, right after the
+        # reads) and limit (the commands); a tick's monitor time is the sum.
+        observe, limit = monitor.observe, monitor.limit
+        observed = [0.0]
 
-        def timed_check(states, commands, now_s, device_faults=None):  # noqa: ANN001, ANN202
+        def timed_observe(states, now_s, device_faults=None):  # noqa: ANN001, ANN202
+            in_parts[0] = 0.0
+            t0 = time.perf_counter()
+            observe(states, now_s, device_faults)
+            observed[0] = time.perf_counter() - t0
+
+        def timed_limit(commands, now_s):  # noqa: ANN001, ANN202
             first_naive = not parts and monitor.ticks % 2 == 1
             if first_naive:
                 t0 = time.perf_counter()
                 naive.check(commands)
                 series["naive"].append(time.perf_counter() - t0)
-            in_parts[0] = 0.0
             t0 = time.perf_counter()
-            out = check(states, commands, now_s, device_faults)
-            total = time.perf_counter() - t0
+            out = limit(commands, now_s)
+            total = observed[0] + time.perf_counter() - t0
             series["monitor"].append(total)
             if parts:
                 series["rest"].append(total - in_parts[0])
@@ -174,7 +183,7 @@ def monitor_cost(robot: str, seconds: float, parts: bool) -> tuple[dict[str, lis
                 series["naive"].append(time.perf_counter() - t0)
             return out
 
-        monitor.check = timed_check
+        monitor.observe, monitor.limit = timed_observe, timed_limit
         ops = _operators(runtime, loop.clock.now() + 0.1, seconds)
         loop.engage()
         deadline = loop.clock.now()
@@ -306,7 +315,7 @@ def main() -> None:
           f"Python {platform.python_version()})")
     print(f"{'robot':<8} {'stage':<50} {'median us':>10} {'p99 us':>9} {'calls':>7}")
     for robot, (plain, events, parts) in costs.items():
-        rows = [("monitor.check (both arms)", "monitor", plain["monitor"])]
+        rows = [("monitor observe + limit (both arms)", "monitor", plain["monitor"])]
         rows += [(f"  {k}", k.split(" ")[0], v) for k, v in parts.items() if k not in ("monitor", "rest")]
         rows += [("  rest (watchdogs, event book, commands)", "rest", parts["rest"]),
                  ("reference: naive clip monitor (pos + v step)", "naive_clip", plain["naive"])]  # fmt: skip

@@ -403,14 +403,16 @@ class ControlLoop:
             except DriverError as err:  # the previous state stays: its stamp shows its age
                 self.driver_errors += 1
                 monitor.driver_error(name, err)
+        # The watchdogs judge what was read before teleop drains the operator's poses: a pose
+        # that has just arrived then waits only for the work that depends on it.
+        monitor.observe(states, now_s, {name: arm.device_faults() for name, arm in self.arms.items()})
         self.step_teleop(now_s)
         requested: dict[str, JointCommand] = {}
         for name, arm in self.arms.items():
             if arm.lifecycle is not ArmLifecycle.ACTIVE:
                 continue
             requested[name] = self._request(name, now_s)
-        faults = {name: arm.device_faults() for name, arm in self.arms.items()}
-        safe = monitor.check(states, requested, now_s, faults)
+        safe = monitor.limit(requested, now_s)
         stopped = monitor.book.category >= StopCategory.PROTECTIVE_STOP
         commands: dict[str, JointCommand] = {}  # this tick's: a disabled arm has none
         for name, command in safe.items():

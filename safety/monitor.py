@@ -297,7 +297,8 @@ class SafetyMonitor:
         now_s: float,
         device_faults: Mapping[str, tuple[DeviceFault, ...]] | None = None,
     ) -> dict[str, JointCommand]:
-        """Return the commands to send, one per arm in ``commands``.
+        """Return the commands to send, one per arm in ``commands``: :meth:`observe`, then
+        :meth:`limit`.
 
         Args:
             states: every arm's newest measured state.
@@ -305,6 +306,19 @@ class SafetyMonitor:
             now_s: loop time [s], on the clock the states are stamped with.
             device_faults: what each device reports about itself (``Arm.device_faults()``).
         """
+        self.observe(states, now_s, device_faults)
+        return self.limit(commands, now_s)
+
+    def observe(
+        self,
+        states: Mapping[str, JointState],
+        now_s: float,
+        device_faults: Mapping[str, tuple[DeviceFault, ...]] | None = None,
+    ) -> None:
+        """This tick's watchdogs, on what was read: feedback age and loss, readings out of
+        range, device faults, driver errors, missed deadlines, an e-stop request. Call it once
+        per tick before :meth:`limit`. The control loop calls it right after the reads, before
+        teleop drains the operator's poses, so a new pose waits only for what depends on it."""
         self.ticks += 1
         book = self.book
         book.begin_tick()
@@ -326,7 +340,12 @@ class SafetyMonitor:
                 now_s, "", SafetyEventKind.ESTOP_REQUEST, -1, 1.0, 0.0, self._estop_request, StopCategory.ESTOP))
             self._estop_request = None
         book.end_tick()
-        if book.category >= StopCategory.PROTECTIVE_STOP:
+
+    def limit(self, commands: Mapping[str, JointCommand], now_s: float) -> dict[str, JointCommand]:
+        """The commands to send, one per arm in ``commands`` (the requested command of each arm
+        that is to be written this tick): the stop's next samples while a stop is latched, the
+        checked commands otherwise. :meth:`observe` must have run this tick."""
+        if self.book.category >= StopCategory.PROTECTIVE_STOP:
             return {arm: self._stop(arm, now_s) for arm in commands}
         return self._checked(commands, now_s)
 
