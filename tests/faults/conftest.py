@@ -78,16 +78,20 @@ class Rig:
         return pose.translation.copy(), quat
 
     def physics_speed(self, arm: str, window_s: float = 0.05) -> float:
-        """Largest joint speed of the simulated arm over the last ``window_s`` [rad/s]; NaN
-        (which passes no comparison) while the window holds fewer than two samples: a stalled
-        loop has seen neither motion nor rest."""
+        """How fast the simulated arm moved over the last ``window_s`` [rad/s]: the largest
+        joint's range of positions over the window's time span. NaN (which passes no
+        comparison) while the window holds fewer than two samples: a stalled loop has seen
+        neither motion nor rest.
+
+        Not the largest step over its own time: a sample is stamped with its tick's time but
+        reads the physics when the tick ends, and on a loaded host two ticks can end within a
+        millisecond, so a step of a settling servo's last 1e-7 rad read as 1e-3 rad/s."""
         now = self.now()
         recent = [s for s in self.samples[-200:] if s.t_s >= now - window_s]
-        if len(recent) < 2:
+        if len(recent) < 2 or recent[-1].t_s <= recent[0].t_s:
             return float("nan")
         q = np.array([s.q_rad[arm] for s in recent])
-        t = np.array([s.t_s for s in recent])
-        return float(np.max(np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None]))
+        return float(np.ptp(q, axis=0).max() / (recent[-1].t_s - recent[0].t_s))
 
     def since(self, t_s: float) -> list[Sample]:
         return [s for s in self.samples if s.t_s >= t_s]
