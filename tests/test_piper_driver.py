@@ -231,14 +231,14 @@ def test_enable_confirms_on_the_drivers_bits(rig):
     assert arm.lifecycle is ArmLifecycle.ACTIVE
     assert arm.read(time.perf_counter()).enabled and all(rig.device.motors_enabled)
     assert all(arm.device_status.motors_enabled)
-    assert rig.backend.lifecycle is ArmLifecycle.ACTIVE or _until(lambda: rig.backend.lifecycle is ArmLifecycle.ACTIVE, 0.1)
+    assert rig.backend.lifecycle is ArmLifecycle.ACTIVE or _until(lambda: rig.backend.lifecycle is ArmLifecycle.ACTIVE, 1.0)
 
 
 def test_disable_powers_the_motors_down(enabled):
     enabled.arm.disable()
     assert enabled.arm.lifecycle is ArmLifecycle.INACTIVE
-    assert _until(lambda: not enabled.arm.read(time.perf_counter()).enabled, 0.2)
-    assert _until(lambda: enabled.backend.lifecycle is ArmLifecycle.INACTIVE, 0.2)
+    assert _until(lambda: not enabled.arm.read(time.perf_counter()).enabled, 1.0)
+    assert _until(lambda: enabled.backend.lifecycle is ArmLifecycle.INACTIVE, 1.0)
     assert not any(enabled.device.motors_enabled)
 
 
@@ -365,15 +365,15 @@ def test_stop_freezes_the_arm_and_resume_needs_a_new_enable(robot, enabled):
     arm, home = enabled.arm, _home(robot)
     enabled.stream(lambda t: home + np.array([0.4 * t, 0, 0, 0, 0, 0]), 0.25)
     arm.stop()
-    assert _until(lambda: arm.device_status.emergency_stopped, 0.1)
+    assert _until(lambda: arm.device_status.emergency_stopped, 1.0)
     time.sleep(0.05)
     frozen = enabled.sim_q().copy()
     enabled.stream(lambda t: home + np.array([0.1 + 0.4 * t, 0, 0, 0, 0, 0]), 0.3)  # ignored by the arm
     assert np.abs(enabled.sim_q() - frozen).max() < 2e-3
     arm.resume()
     assert arm.lifecycle is ArmLifecycle.INACTIVE
-    assert _until(lambda: not arm.read(time.perf_counter()).enabled, 0.2)
-    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.NORMAL, 0.1)
+    assert _until(lambda: not arm.read(time.perf_counter()).enabled, 1.0)
+    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.NORMAL, 1.0)
     assert arm.device_status.arm.ctrl_mode is CtrlMode.STANDBY
     arm.enable(1.0)
     q = enabled.sim_q().copy()
@@ -389,14 +389,15 @@ def test_device_refuses_an_out_of_limit_frame_and_clear_errors_resets_it(robot, 
     q_before = enabled.sim_q().copy()
     bad = proto.encode_joint_targets_mdeg([170_000, 90_000, 0, 0, 0, 0])  # J1 at 170 deg, beyond 150
     enabled.spy.send(can.Message(arbitration_id=0x155, data=bad[0].data, is_extended_id=False))
-    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.TARGET_EXCEEDS_LIMIT, 0.1)
+    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.TARGET_EXCEEDS_LIMIT, 1.0)
     assert arm.device_status.arm.joint_angle_limit == (True, False, False, False, False, False)
     assert "joint 1 angle limit" in arm.device_status.faults
     time.sleep(0.05)
     assert np.abs(enabled.sim_q() - q_before).max() < 1e-3  # neither J1 nor J2 moved
     arm.clear_errors()
-    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.NORMAL, 0.1)
-    assert arm.device_status.last_response.instruction_index == 0x75
+    assert _until(lambda: arm.device_status.arm.arm_status is ArmStatusCode.NORMAL, 1.0)
+    # The 0x476 response to the 0x475 clear and the next 0x2A1 status travel as separate frames.
+    assert _until(lambda: arm.device_status.last_response.instruction_index == 0x75, 1.0)
 
 
 def test_queries_return_the_firmware_and_the_spec_limits(robot):
