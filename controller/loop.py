@@ -209,8 +209,13 @@ class ControlLoop:
         self.states[name] = state
         try:
             self.monitor.reset(name, state, now)
-        except ImplausibleFeedback:
-            arm.disable()
+        except ImplausibleFeedback as err:
+            try:
+                arm.disable()
+            except DriverError as disable_err:  # the reading stays the error to report
+                self.driver_errors += 1
+                err.add_note(f"disabling arm {name!r} after it also failed: {disable_err}")
+                _log.error("arm %r: disable after an implausible reading failed: %s", name, disable_err)
             self.monitor.mark_disabled(name, now)
             raise
         self.channels[name].anchor(state)

@@ -4,6 +4,7 @@ motor over-temperature. Each reaction is read off the simulated arm."""
 
 from __future__ import annotations
 
+import can
 import numpy as np
 import pytest
 
@@ -119,6 +120,33 @@ def test_an_arm_reading_out_of_its_range_at_start_is_not_commanded(robots, servi
         assert runtime.arms["right"].lifecycle is ArmLifecycle.INACTIVE  # enabled, then let go at once
         assert runtime.arms["right"].counters.commands_written == 0
         assert runtime.monitor.book.faults["feedback_out_of_range:right"].category is StopCategory.ESTOP
+    finally:
+        runtime.close()
+
+
+def test_a_bad_reading_at_start_stays_the_error_when_letting_go_of_the_arm_fails_too(robots, service, tmp_path):
+    """The CAN adapter refuses the disable frame (no real bus can be made to do that here, so
+    the test makes ``send`` raise for it): the error raised still names the reading, with the
+    failed disable added to it, not the other way round."""
+    svc = service.model_copy(update={"safety_log_dir": str(tmp_path / "safety")})
+    runtime = build_runtime(svc, robots["piper"], devices="virtual")
+    try:
+        runtime.virtual.devices["right"].set_joint_reading(2, -9.0)
+        bus = runtime.arms["right"]._bus
+        send = bus.send
+
+        def refuse_disable(msg, timeout=None):  # noqa: ANN001, ANN202
+            if msg.arbitration_id == 0x471 and msg.data[1] == 0x01:
+                raise can.CanOperationError("transmit buffer full")
+            return send(msg, timeout)
+
+        bus.send = refuse_disable
+        with pytest.raises(ImplausibleFeedback, match=r"arm 'right': joint 1 reads -9.0000 rad") as caught:
+            runtime.loop.start()
+        assert any("disabling arm 'right' after it also failed" in note for note in caught.value.__notes__)
+        assert runtime.arms["right"].counters.commands_written == 0  # never commanded
+        assert runtime.loop.driver_errors >= 1
+        bus.send = send
     finally:
         runtime.close()
 
