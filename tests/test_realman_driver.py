@@ -117,8 +117,13 @@ class TestStreaming:
         err, frames = _stream(arm, backend, q0, 1.0)
         assert err < TRACKING_BOUND_RAD, f"arm lagged the stream by {err:.4f} rad"
         assert frames >= 0.55 * RATE_HZ  # >= 110 Hz (the controller needs >= 100 Hz) even on a loaded host
+        assert arm.counters.frames_sent == frames
+        # The device parses the socket on its own thread: the last frame may still be in flight.
+        deadline = time.perf_counter() + 1.0
+        while device.counters.get("frames_accepted", 0) < frames and time.perf_counter() < deadline:
+            time.sleep(0.005)
         c = device.counters
-        assert c["frames_accepted"] == frames == arm.counters.frames_sent
+        assert c["frames_accepted"] == frames
         assert c.get("frames_rejected_step", 0) == c.get("frames_rejected_speed", 0) == 0
         status = arm.device_status
         assert status.link_ok and not status.faults and status.arm_status is ArmCurrentStatus.MOVE_THROUGH_JOINT
