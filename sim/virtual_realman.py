@@ -308,8 +308,11 @@ class VirtualRealman:
 
     def _serve(self, client: _Client) -> None:
         splitter = P.LineSplitter(self.max_line_bytes)
-        client.sock.settimeout(0.1)
         try:
+            try:
+                client.sock.settimeout(0.1)
+            except OSError:  # stop() closed the socket before this thread first ran
+                return
             while not self._stop.is_set():
                 try:
                     data = client.sock.recv(65536)

@@ -80,7 +80,11 @@ def arm(rig, device):
 
 
 def _stream(arm: RealmanArm, backend: MujocoArm, q0: np.ndarray, duration_s: float, amp_rad: float = 0.3, grip=None):
-    """Stream a 0.5 Hz sine on joints 1, 2 and 6 at RATE_HZ; return (p95 tracking error [rad], frames)."""
+    """Stream a 0.5 Hz sine on joints 1, 2 and 6 at RATE_HZ; return (p95 tracking error [rad], frames).
+
+    The sine advances one period per frame, as the control loop's commands do, not with the wall
+    clock: a sender stalled by a loaded host then sends its next frame late, not a longer step
+    (which the controller would judge too fast for its period, and refuse)."""
     t0 = time.perf_counter()
     errors, k = [], 0
     while True:
@@ -88,7 +92,7 @@ def _stream(arm: RealmanArm, backend: MujocoArm, q0: np.ndarray, duration_s: flo
         if now - t0 > duration_s:
             break
         q = q0.copy()
-        s = amp_rad * math.sin(math.pi * (now - t0))
+        s = amp_rad * math.sin(math.pi * k / RATE_HZ)
         q[[0, 1, 5]] += [s, 0.5 * s, -s]
         arm.write(JointCommand(now, q, np.zeros(q.size), grip), now)
         if now - t0 > 0.2:
@@ -123,7 +127,7 @@ class TestStreaming:
         while device.counters.get("frames_accepted", 0) < frames and time.perf_counter() < deadline:
             time.sleep(0.005)
         c = device.counters
-        assert c["frames_accepted"] == frames
+        assert c["frames_accepted"] == frames, {k: v for k, v in c.items() if k.startswith(("frames", "lines"))}
         assert c.get("frames_rejected_step", 0) == c.get("frames_rejected_speed", 0) == 0
         status = arm.device_status
         assert status.link_ok and not status.faults and status.arm_status is ArmCurrentStatus.MOVE_THROUGH_JOINT

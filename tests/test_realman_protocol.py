@@ -188,9 +188,18 @@ class TestGuard:
         est = P.PeriodEstimator(alpha=0.5, reset_gap_s=0.1)
         assert est.update(0.0) is None and est.period_s is None
         assert est.update(0.005) == pytest.approx(0.005) and est.period_s == pytest.approx(0.005)
-        est.update(0.006)
-        assert est.period_s == pytest.approx(0.003)
+        est.update(0.0075)
+        assert est.period_s == pytest.approx(0.00375)
         assert est.update(1.0) is None and est.period_s is None
+        # After a gap, a burst (frames queued behind a stall) neither starts nor drags the
+        # estimate: intervals under the controller's fastest period, 2 ms, are not averaged.
+        for t in (1.0011, 1.0025, 1.0041):
+            assert est.update(t) is not None
+        assert est.period_s is None
+        est.update(1.0091)
+        assert est.period_s == pytest.approx(0.005)
+        est.update(1.0106)
+        assert est.period_s == pytest.approx(0.005)
 
 
 class TestPush:

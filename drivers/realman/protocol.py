@@ -27,6 +27,7 @@ __all__ = [
     "PASSTHROUGH_MAX_STEP_DEG",
     "PASSTHROUGH_MAX_SPEED_DEG_S",
     "HIGH_FOLLOW_MAX_PERIOD_S",
+    "PASSTHROUGH_MIN_PERIOD_S",
     "PUSH_CYCLE_UNIT_MS",
     "GRIPPER_MIN",
     "GRIPPER_MAX",
@@ -54,6 +55,9 @@ PASSTHROUGH_MAX_SPEED_DEG_S = 180.0
 """Fastest joint motion the pass-through executes [°/s] (J1-J2 rated speed; J3-J7 are 225)."""
 HIGH_FOLLOW_MAX_PERIOD_S = 0.010
 """Longest frame period allowed with ``follow=true`` [s]."""
+PASSTHROUGH_MIN_PERIOD_S = 0.002
+"""Shortest pass-through period the controller runs (its wired port's 2 ms) [s]: frames closer
+together than this are a burst, never a stream's period."""
 PUSH_CYCLE_UNIT_MS = 5
 """``set_realtime_push`` ``cycle`` counts in steps of this many milliseconds."""
 GRIPPER_MIN, GRIPPER_MAX = 1, 1000
@@ -320,7 +324,10 @@ class PeriodEstimator:
     Both ends of the pass-through judge a frame's speed over ``max(interval, period)``: frames
     that arrive in a burst (queued behind a stall and read at once) are not taken for overspeed,
     and a late frame is judged over the time it really took. Intervals shorter than
-    ``min_interval_s`` are such bursts: they are returned but not averaged in.
+    ``min_interval_s`` (default: the controller's fastest pass-through period, 2 ms) are such
+    bursts: they are returned but not averaged in. A lower threshold let a burst's 1-2 ms
+    intervals start the estimate after a gap, and the next frames of the burst, each a normal
+    5 ms step, were then judged over ~1 ms and refused as overspeed.
 
     Args:
         alpha: weight of the newest interval (0..1].
@@ -328,7 +335,8 @@ class PeriodEstimator:
         min_interval_s: shorter intervals do not update the average [s].
     """
 
-    def __init__(self, alpha: float = 0.1, reset_gap_s: float = 0.1, min_interval_s: float = 0.001) -> None:
+    def __init__(self, alpha: float = 0.1, reset_gap_s: float = 0.1,
+                 min_interval_s: float = PASSTHROUGH_MIN_PERIOD_S) -> None:
         if not 0.0 < alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
         self.alpha, self.reset_gap_s, self.min_interval_s = alpha, reset_gap_s, min_interval_s
