@@ -19,7 +19,7 @@ product's safety defaults. The operator is its own process, as a headset PC is: 
 Why 72 Hz and not 60: both processes sleep on the same CLOCK_MONOTONIC, so the operator's
 phase against the loop's 5 ms ticks never drifts. At 60 Hz (16.67 ms = 3 1/3 periods) poses land
 at only three phases of the tick, fixed at random when the run starts, and the p99 then measures
-that draw (5.0-5.7 ms across four runs of one quiet hour). At 72 Hz (13.89 ms = 2 7/9 periods)
+that draw (4.9-5.7 ms across six runs of one quiet hour). At 72 Hz (13.89 ms = 2 7/9 periods)
 they land at nine phases 0.56 ms apart, which cover the whole period as a free-running headset's
 poses do.
 
