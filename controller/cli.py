@@ -230,6 +230,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         service = service.model_copy(update={"zenoh": service.zenoh.model_copy(update={"listen": [args.listen]})})
     if args.data_dir:
         service = service.model_copy(update={"storage": service.storage.model_copy(update={"data_dir": args.data_dir})})
+    virtual = {k: v for k, v in (("base_port", args.base_port), ("link_dir", args.link_dir)) if v is not None}
+    if virtual:
+        service = service.model_copy(update={"virtual": service.virtual.model_copy(update=virtual)})
     node = RobotService(service, robot, service_path=service_path, devices=args.devices)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -289,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override the service's devices mode")
     srv.add_argument("--listen", help="zenoh endpoint to listen on (overrides zenoh.listen), e.g. tcp/127.0.0.1:7447")
     srv.add_argument("--data-dir", help="where intents, episodes and the local queue live (overrides storage.data_dir)")
+    srv.add_argument("--base-port", type=int,
+                     help="devices: external: the first 127.0.0.1 port of `adaptor sim` (overrides virtual.base_port)")
+    srv.add_argument("--link-dir", help="devices: external: folder of the ViperX pty links (overrides virtual.link_dir)")
     srv.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM / Ctrl-C)")
     srv.set_defaults(func=_cmd_serve)
 

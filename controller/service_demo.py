@@ -3,8 +3,14 @@
 This is the whole shared-autonomy flow on the embedded default, the way it runs on a robot PC
 (``adaptor demo``; the end-to-end test asserts on the same report):
 
-1. start ``adaptor serve`` (the PIPER on its virtual CAN devices) with a loopback zenoh
-   endpoint and a fresh data folder, and wait for it to say it is serving;
+1. start the arms: with ``devices: virtual`` (the default) ``adaptor sim`` in a process of its
+   own, the virtual CAN devices (MuJoCo PIPERs) on 127.0.0.1, as a robot PC's arms are hardware
+   outside its service; then ``adaptor serve --devices external`` with a loopback zenoh
+   endpoint and a fresh data folder, and wait for it to say it is serving. Run in the
+   service's process, the devices' ~6,000 frames/s of Python threads kept that process's
+   interpreter busy nearly all the time (80-90 % of a core) while the second core stood idle:
+   their threads then went 50 ms without a turn now and then, and the service rightly
+   e-stopped on stale feedback;
 2. **teleop + record**: the operator starts a recording, holds the deadman and traces a square
    with the left hand-controller (a :class:`sim.operator.SimulatedOperator` stream of
    PoseStamped + Joy at 72 Hz), releases the deadman and stops the recording: the service
@@ -19,6 +25,9 @@ This is the whole shared-autonomy flow on the embedded default, the way it runs 
 
 What is measured comes from the service's own publications (``joint_states``, ``status``) and
 files (the intent store, the task queue), read the way an operator's tools would read them.
+The run is OK only if the arm went round the square while teleoperated and again in ASSIST
+(:attr:`ServiceDemoReport.problems` says what was missing): a task "repeated" by an arm that
+never moved is no success.
 """
 
 from __future__ import annotations
@@ -65,6 +74,13 @@ class ServiceDemoReport:
     poses_rejected: int = 0
     square_deviation_p95_m: float = float("nan")
     square_deviation_max_m: float = float("nan")
+    square_extent_m: float = 0.0
+    """The smaller of the TCP path's two extents in the square's plane while teleoperated (an
+    arm that stayed put: 0; one that went round the square: about ``side_m``)."""
+    devices: str = "virtual CAN devices"
+    """Where the arms were: the devices' own process (``adaptor sim``), or the service's."""
+    recordings: int = 0
+    """Demonstrations recorded: 2 when a stop interrupted the first and the operator redid it."""
     intent: dict = field(default_factory=dict)
     task_id: int = -1
     claim_after_s: float = float("nan")
@@ -85,14 +101,82 @@ class ServiceDemoReport:
     log_tail: str = ""
 
     @property
+    def problems(self) -> list[str]:
+        """Why the run is not OK (empty when it is): the flow's steps, and the arm's motion
+        behind them, since a task can be "confirmed" by an arm that never left its start."""
+        out = []
+        if self.square_extent_m < 0.8 * self.side_m:
+            out.append(f"the arm did not go round the square while teleoperated (TCP path {self.square_extent_m * 100:.1f} "
+                       f"cm across, the square {self.side_m * 100:.0f} cm)")  # fmt: skip
+        if self.intent.get("keyframes", 0) < 2:
+            out.append(f"the intent has {self.intent.get('keyframes', 0)} keyframes (at least 2 expected)")
+        if self.task_state != "succeeded":
+            out.append(f"the task ended {self.task_state or 'unknown'}")
+        elif self.replay_extent_m < 0.8 * self.side_m:
+            out.append(f"the arm did not repeat the square in ASSIST (TCP path {self.replay_extent_m * 100:.1f} cm across)")
+        if self.exit_code != 0:
+            out.append(f"adaptor serve exited with {self.exit_code}")
+        return out
+
+    @property
     def ok(self) -> bool:
-        return self.task_state == "succeeded" and self.exit_code == 0 and self.intent.get("keyframes", 0) >= 2
+        return not self.problems
 
 
 def _port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _free_base_port(n_arms: int) -> int:
+    """A base port whose ``adaptor sim`` ports (``base + 10 i`` and the next, per arm) are free
+    on 127.0.0.1 now; drawn from 20000-59999 so that two demos rarely try the same one."""
+    rng = np.random.default_rng()
+    for _ in range(50):
+        base = int(rng.integers(2000, 6000)) * 10
+        ports = [base + 10 * i + k for i in range(n_arms) for k in (0, 1)]
+        try:
+            for port in ports:
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        return base
+    raise RuntimeError("no free range of 127.0.0.1 ports for adaptor sim")
+
+
+def _start_devices(service_path: Path, work: Path, n_arms: int, timeout_s: float) -> tuple[subprocess.Popen, int]:
+    """``adaptor sim`` for the service file's robot in its own process, its log in ``work``;
+    returns once it says it is ready (its base port with it)."""
+    base = _free_base_port(n_arms)
+    cmd = [sys.executable, "-m", "controller.cli", "sim", "--config", str(service_path), "--base-port", str(base),
+           "--link-dir", str(work)]  # fmt: skip
+    log_path = work / "sim.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                                cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        text = log_path.read_text(errors="replace")
+        if "adaptor sim: ready" in text:
+            return proc, base
+        if proc.poll() is not None:
+            break
+        time.sleep(0.1)
+    _terminate(proc, 5.0)
+    raise RuntimeError(f"adaptor sim did not start within {timeout_s:g} s; its log ends:\n"
+                       + "".join(log_path.read_text(errors="replace").splitlines(keepends=True)[-15:]))  # fmt: skip
+
+
+def _terminate(proc: subprocess.Popen, timeout_s: float) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -182,11 +266,19 @@ def run_service_demo(
     data = work / "data"
     port = _port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    name = load_service_config(service_path)[0].name or robot.config.robot
+    service = load_service_config(service_path)[0]
+    name = service.name or robot.config.robot
     report = ServiceDemoReport(name, side_m)
     log_path = work / "serve.log"
     cmd = [sys.executable, "-m", "controller.cli", "serve", "--config", str(service_path), "--listen", endpoint,
            "--data-dir", str(data)]  # fmt: skip
+    sim: subprocess.Popen | None = None
+    if service.devices == "virtual" and service.virtual.task is None:  # a task scene's check reads the physics
+        sim, base = _start_devices(service_path, work, len(robot.arm_specs), startup_timeout_s)
+        cmd += ["--devices", "external", "--base-port", str(base), "--link-dir", str(work)]
+        report.devices = "virtual CAN devices in their own process (adaptor sim)"
+    else:
+        report.devices = f"{service.devices} devices"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with open(log_path, "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -199,7 +291,12 @@ def run_service_demo(
             raise RuntimeError(f"adaptor serve exited with {proc.returncode}")
         report.mode_trace.append(status["mode"])
         _clear_protective_stop(op, report)
-        _teleop_and_record(op, report, side_m, square_s, seed)
+        for attempt in range(2):  # a demonstration a stop cut short is redone, once
+            report.recordings += 1
+            if not _teleop_and_record(op, report, side_m, square_s, seed + attempt, keep_if_stopped=attempt == 1):
+                break
+            time.sleep(1.0)  # the arm comes to rest in the stop
+            _clear_protective_stop(op, report)
         _queue_and_assist(op, report, data)
         final = op.ask({"cmd": "status"})["status"]
         report.loop, report.safety = final["loop"], final["safety"]
@@ -207,13 +304,9 @@ def run_service_demo(
     finally:
         if op is not None:
             op.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _terminate(proc, 30.0)
+        if sim is not None:  # after the service: it brought the arms to rest on them
+            _terminate(sim, 15.0)
         report.exit_code = proc.returncode
         report.log_tail = "".join(log_path.read_text(errors="replace").splitlines(keepends=True)[-15:])
     return report
@@ -239,8 +332,21 @@ def _trace(op: _Operator, report: ServiceDemoReport) -> None:
         report.mode_trace.append(mode)
 
 
-def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, square_s: float, seed: int) -> None:
-    """Record while tracing a square with the deadman held; the TCP's deviation from it."""
+_STOPPED = ("protective_stop", "estop")
+
+
+def _stopped(op: _Operator) -> bool:
+    """The service's newest status shows a stop."""
+    return bool(op.statuses) and op.statuses[-1].get("mode") in _STOPPED
+
+
+def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, square_s: float, seed: int,
+                       *, keep_if_stopped: bool = True) -> bool:  # fmt: skip
+    """Record while tracing a square with the deadman held; the TCP's deviation from it.
+
+    Returns whether a stop interrupted the demonstration. Its recording is then cancelled
+    rather than stored (a demonstration the arm did not follow is no intent), unless
+    ``keep_if_stopped``."""
     path = square_path(_HAND_START_M + np.array([side_m / 2, 0.0, side_m / 2]), np.array([1.0, 0.0, 0.0, 0.0]),
                        side_m=side_m, plane="xz", duration_s=square_s, hold_s=0.3)  # fmt: skip
     start_s = time.monotonic() + 0.5
@@ -254,6 +360,7 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
         report.poses_sent += 1
         time.sleep(1 / 72)
     tcp0: np.ndarray | None = None
+    interrupted = False
     end_s = start_s + hand.duration_s + 0.3  # the expert's stream runs past the path's time (pauses, corrections)
     while (now := time.monotonic()) < end_s:
         for sample in hand.due(now):
@@ -262,6 +369,7 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
         if tcp0 is None and op.states:
             tcp0 = op.tcp(op.states[-1][1])
         _trace(op, report)
+        interrupted = interrupted or _stopped(op)
         time.sleep(0.004)
     t_square = (start_s, end_s)
     for _ in range(10):  # deadman released: the arm holds, the clutch lets go
@@ -269,6 +377,12 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
         report.poses_sent += 1
         time.sleep(1 / 72)
     time.sleep(0.3)
+    interrupted = interrupted or _stopped(op)
+    if interrupted and not keep_if_stopped:
+        reply = op.ask({"cmd": "record", "action": "cancel"})
+        if not reply.get("ok"):
+            raise RuntimeError(f"record cancel refused: {reply}")
+        return True
     reply = op.ask({"cmd": "record", "action": "stop"})
     if not reply.get("ok"):
         raise RuntimeError(f"record stop refused: {reply}")
@@ -281,6 +395,9 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
     dev = _polyline_distance(tcps, square)
     report.square_deviation_p95_m = float(np.percentile(dev, 95))
     report.square_deviation_max_m = float(dev.max())
+    extent = tcps.max(axis=0) - tcps.min(axis=0)
+    report.square_extent_m = float(min(extent[0], extent[2]))  # x forward, z up: the square's plane
+    return interrupted
 
 
 def _queue_and_assist(op: _Operator, report: ServiceDemoReport, data: Path) -> None:
@@ -353,8 +470,10 @@ def format_service_report(r: ServiceDemoReport) -> str:
     loop, safety = r.loop or {}, r.safety or {}
     res = r.task_result
     rows = [
-        ("serve", f"adaptor serve: {r.robot}, virtual CAN devices, zenoh on 127.0.0.1; modes {' -> '.join(r.mode_trace)}"),
-        ("teleop", f"left hand traced a {r.side_m * 100:.0f} cm square: TCP off the square p95 "
+        ("serve", f"adaptor serve: {r.robot}, {r.devices}, zenoh on 127.0.0.1; modes {' -> '.join(r.mode_trace)}"),
+        ("teleop", f"left hand traced a {r.side_m * 100:.0f} cm square"
+                   + (" (twice: a stop cut the first short)" if r.recordings > 1 else "")
+                   + f": the TCP's path {r.square_extent_m * 100:.1f} cm across, off the square p95 "
                    f"{r.square_deviation_p95_m * mm:.1f} mm, max {r.square_deviation_max_m * mm:.1f} mm; "
                    f"{r.poses_sent} poses sent, {r.poses_counted} received, {r.poses_rejected} rejected"),
         ("record", f"intent #{r.intent.get('id')}: {r.intent.get('samples')} samples -> "
@@ -375,5 +494,5 @@ def format_service_report(r: ServiceDemoReport) -> str:
     width = max(len(k) for k, _ in rows)
     lines = ["adaptor demo: teleop, record, queue and assisted execution through adaptor serve over zenoh"]
     lines += [f"  {k:<{width}}  {v}" for k, v in rows]
-    lines.append("  result: " + ("OK" if r.ok else "FAILED"))
+    lines.append("  result: " + ("OK" if r.ok else "FAILED: " + "; ".join(r.problems)))
     return "\n".join(lines)

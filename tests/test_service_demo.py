@@ -1,11 +1,12 @@
-"""The main demo's flow, end to end: ``adaptor serve`` in its own process (the PIPER on virtual CAN
-devices), the operator over zenoh on 127.0.0.1: teleop while recording, an intent stored, a
-task queued with it, the service running it in ASSIST with the intent-replay policy, the
-operator confirming, SIGTERM. What is asserted is what the simulated arm did (read back from
-the service's joint_states) and what the service's files hold."""
+"""The main demo's flow, end to end: ``adaptor sim`` (two virtual PIPERs on CAN) and ``adaptor
+serve`` each in its own process, the operator over zenoh on 127.0.0.1: teleop while recording,
+an intent stored, a task queued with it, the service running it in ASSIST with the
+intent-replay policy, the operator confirming, SIGTERM. What is asserted is what the simulated
+arm did (read back from the service's joint_states) and what the service's files hold."""
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import h5py
@@ -14,7 +15,8 @@ import yaml
 
 from controller.config import load_service_config
 from controller.intent_store import IntentStore
-from controller.service_demo import format_service_report, run_service_demo
+from controller import service_demo
+from controller.service_demo import ServiceDemoReport, format_service_report, run_service_demo
 from controller.task_queue import TaskQueue
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,3 +72,44 @@ def test_the_demo_runs_teleop_record_queue_and_assist_through_adaptor_serve(tmp_
     assert r.replay_deviation_p95_m < 0.03 and r.end_error_rad < 0.02, text
     assert np.isfinite(r.loop["rate_hz"]) and r.safety["category"] == "none", text  # (after any reset)
     assert r.exit_code == 0
+
+
+def test_the_demo_is_not_ok_when_the_arm_never_went_round_the_square():
+    """A stop that froze the arm made an earlier demo "succeed": the intent was the arm at rest,
+    the task repeated that, the operator confirmed it. The verdict reads the arm's motion."""
+    moved = ServiceDemoReport("piper", 0.1, square_extent_m=0.103, intent={"keyframes": 12}, task_state="succeeded",
+                              replay_extent_m=0.104, exit_code=0)  # fmt: skip
+    assert moved.ok and moved.problems == []
+    frozen = ServiceDemoReport("piper", 0.1, square_extent_m=0.002, intent={"keyframes": 4}, task_state="succeeded",
+                               replay_extent_m=0.001, exit_code=0)  # fmt: skip
+    assert not frozen.ok
+    assert "did not go round the square while teleoperated" in frozen.problems[0]
+    assert "did not repeat the square in ASSIST" in frozen.problems[1]
+    assert "result: FAILED: the arm did not go round" in format_service_report(frozen)
+
+
+def test_a_demonstration_cut_short_by_a_stop_is_cancelled_and_done_again(tmp_path, monkeypatch):
+    """The operator e-stops the robot 1 s into the first demonstration: the demo cancels that
+    recording (nothing stored), resets, enables and demonstrates again; the flow then goes on
+    with the second recording as the task's intent."""
+    path = _service_file(tmp_path)
+    _, robot = load_service_config(path)
+    calls = []
+    record = service_demo._teleop_and_record
+
+    def first_one_stopped(op, report, *args, **kwargs):  # noqa: ANN001, ANN202
+        calls.append(kwargs.get("keep_if_stopped"))
+        if len(calls) == 1:
+            threading.Timer(1.0, lambda: op.ask({"cmd": "estop", "reason": "test: the operator's e-stop"})).start()
+        return record(op, report, *args, **kwargs)
+
+    monkeypatch.setattr(service_demo, "_teleop_and_record", first_one_stopped)
+    work = tmp_path / "demo"
+    r = run_service_demo(path, robot, side_m=0.06, square_s=4.0, work_dir=work)
+    text = format_service_report(r)
+    assert calls == [False, True] and r.recordings == 2, text
+    assert "estop" in r.mode_trace and any("estop" in reset.lower() for reset in r.resets), text
+    assert r.ok, text + "\n" + r.log_tail
+    with IntentStore(work / "data" / "intents.sqlite") as store:
+        assert [i.id for i in store.list()] == [int(r.intent["id"])]  # the cut one was cancelled, not stored
+    assert "(twice: a stop cut the first short)" in text
