@@ -226,7 +226,7 @@ DevicesMode = Literal["virtual", "external", "hardware", "direct"]
   reached through the real drivers and protocols (a python-can ``virtual`` channel, TCP/UDP on
   127.0.0.1, a pseudo-terminal);
 * ``external``: the same virtual devices run by ``adaptor sim`` in another process, reached on
-  their cross-process endpoints (a python-can-remote bridge, TCP/UDP, a pty symlink);
+  their cross-process endpoints (a vcan or ``canlink`` hub, TCP/UDP, a pty symlink);
 * ``direct``: no protocol, the in-process MuJoCo arms behind the ``Arm`` interface (lock-step).
 """
 

@@ -9,7 +9,7 @@ only with other endpoints than the robot file's:
 driver     in this process                 from another process (``cross_process=True``)
 =========  ==============================  ==============================================
 piper      python-can ``virtual`` channel  Linux ``vcan<i>`` when one is up, else a
-                                           python-can-remote bridge on 127.0.0.1
+                                           ``canlink`` hub on 127.0.0.1 (sim/can_link.py)
 realman    JSON/TCP server on 127.0.0.1,   the same on a fixed port from ``base_port``
            any free port; UDP push to
            127.0.0.1
@@ -27,7 +27,6 @@ import itertools
 import logging
 import os
 import tempfile
-import threading
 from dataclasses import dataclass, field
 from collections.abc import Mapping
 from typing import Any, Protocol
@@ -110,7 +109,7 @@ def external_endpoint(
         vcan = _vcan(index)
         if vcan is not None:
             return {"interface": "socketcan", "channel": vcan}
-        return {"interface": "remote", "channel": f"ws://127.0.0.1:{port}/"}
+        return {"interface": "canlink", "channel": f"127.0.0.1:{port}"}
     if driver == "realman":
         return {"host": "127.0.0.1", "port": port + 1, "udp_bind_host": "127.0.0.1", "push_ip": None, "udp_port": 0}
     if driver == "viperx":
@@ -293,39 +292,23 @@ def _start_piper(
 ) -> tuple[_Device, dict[str, Any]]:
     from .virtual_piper import VirtualPiper
 
+    bus: can.BusABC
     if external is not None and external["interface"] == "socketcan":
         bus = can.Bus(interface="socketcan", channel=external["channel"])
+        endpoint = dict(external)
+    elif external is not None:
+        from .can_link import CanLinkHub
+
+        bus = CanLinkHub(int(str(external["channel"]).rsplit(":", 1)[1]))
         endpoint = dict(external)
     else:
         channel = f"adaptor-{tag}-{arm}"
         bus = can.Bus(interface="virtual", channel=channel)
         endpoint = {"interface": "virtual", "channel": channel}
-        if external is not None:
-            endpoint = dict(external)
-            _serve_remote(channel, int(external["channel"].rsplit(":", 1)[1].strip("/")), robot)
     device = VirtualPiper(backend, bus, owns_bus=True)
     device.start()
     robot._closers.append(device.stop)
     return device, endpoint
-
-
-def _serve_remote(channel: str, port: int, robot: VirtualRobot) -> None:
-    """Bridge the virtual channel to 127.0.0.1:``port`` (python-can-remote, a WebSocket server)."""
-    from can_remote.server import RemoteServer
-
-    server = RemoteServer(host="127.0.0.1", port=port, interface="virtual", channel=channel)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05},
-                              name=f"can-remote-{port}", daemon=True)  # fmt: skip
-    thread.start()
-
-    def close() -> None:
-        server.shutdown()
-        for client in list(server.clients):
-            client.running = False
-        server.server_close()
-        thread.join(timeout=2.0)
-
-    robot._closers.append(close)
 
 
 def _base_pose(sim: MujocoSim, root_body: str) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:

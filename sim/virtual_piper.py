@@ -683,6 +683,8 @@ class VirtualPiper:
                 self._n_silenced += len(frames)
             return
         sent = sent_feedback = errors = dropped = corrupted = 0
+        send_many = getattr(self.bus, "send_many", None)  # a canlink hub: the burst in one write
+        burst: list[can.Message] = []
         for k, frame in enumerate(frames):
             arbitration_id, data = frame.arbitration_id, frame.data
             if drop or corrupt:
@@ -693,14 +695,22 @@ class VirtualPiper:
                 if r < drop + corrupt:
                     arbitration_id, data = corrupt_frame(rng, mode, arbitration_id, data)
                     corrupted += 1
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+            if send_many is not None:
+                burst.append(msg)
+                sent += 1
+                sent_feedback += k < n_feedback
+                continue
             try:
-                self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+                self.bus.send(msg)
                 sent += 1
                 sent_feedback += k < n_feedback
             except (can.CanError, OSError, ValueError) as err:
                 errors += 1
                 if self._n_send_errors == 0:
                     _log.warning("virtual PIPER: send failed: %s", err)
+        if burst:
+            send_many(burst)  # never raises: a client that cannot take it is dropped off the hub
         with self._lock:
             self._n_sent += sent
             self._n_feedback += sent_feedback
