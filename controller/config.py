@@ -416,6 +416,22 @@ def load_robot_config(path: str | Path) -> LoadedRobot:
         raise config_error(
             path, root, ("ik", "posture_rad"), f"expected {len(expected)} values, got {len(config.ik.posture_rad)}"
         )
+    for key in ("position_min_rad", "position_max_rad"):
+        own = getattr(config.ik, key)
+        if own is None:
+            continue
+        if len(own) != len(expected):
+            raise config_error(path, root, ("ik", key), f"expected {len(expected)} values (null: the joint's limit), got {len(own)}")
+        for i, (name, joint) in enumerate(config.joints.items()):
+            lo, hi = joint.position_rad
+            bound = own[i]
+            if bound is None:
+                continue
+            if not lo <= bound <= hi:
+                raise config_error(path, root, ("ik", key, i), f"{bound} is outside {name}'s [{lo}, {hi}]")
+            home = config.home_rad[i]
+            if (home < bound) if key == "position_min_rad" else (home > bound):
+                raise config_error(path, root, ("ik", key, i), f"{bound} excludes {name}'s home_rad {home}")
     joints = list(config.joints.values())
     limits = JointLimits(
         position_min_rad=np.array([j.position_rad[0] for j in joints]),

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from drivers import ConfigModel, JointLimits
 from drivers.description import PinocchioArm
@@ -77,6 +77,14 @@ class IKConfig(ConfigModel):
     """Manipulability threshold as a fraction of the arm's median over its joint box."""
     position_margin_rad: float = Field(0.02, ge=0)
     """The IK keeps this far inside the configured position limits."""
+    position_min_rad: list[float | None] | None = None
+    """The IK's own lower joint bounds where they must be tighter than the arm's (one entry per
+    joint, ``null``: the arm's limit), e.g. to keep an elbow on one side of its stretched
+    singularity. An IK that reached through the PIPER's (J3 = -2.756 rad) for a target out of
+    range bent the elbow the other way, to J3's limit, and could not come back: the arm stayed
+    at its workspace wall while the hand returned home."""
+    position_max_rad: list[float | None] | None = None
+    """Upper bounds, as ``position_min_rad``."""
     posture_gain_per_s: float = Field(2.0, ge=0)
     """Null-space pull toward ``posture_rad`` for redundant arms [1/s]."""
     posture_rad: list[float] | None = None
@@ -93,6 +101,13 @@ class IKConfig(ConfigModel):
         if self.posture_rad is not None and not all(np.isfinite(self.posture_rad)):
             raise ValueError("posture_rad must be finite")
         return self
+
+    @field_validator("position_min_rad", "position_max_rad")
+    @classmethod
+    def _finite_or_null(cls, values: list[float | None] | None) -> list[float | None] | None:
+        if values is not None and not all(v is None or math.isfinite(v) for v in values):
+            raise ValueError(f"entries must be finite numbers or null, got {values}")
+        return values
 
 
 class IKStatus(enum.Enum):
@@ -139,6 +154,19 @@ class IKOutput:
         self.limited_mask = np.zeros(self.n, dtype=bool)
 
 
+def _tighter(arm_rad: np.ndarray, own: list[float | None] | None, pick: np.ufunc, key: str) -> np.ndarray:
+    """The arm's bounds, with the IK's own ``own`` entries where they are tighter."""
+    out = np.array(arm_rad, dtype=float)
+    if own is None:
+        return out
+    if len(own) != len(out):
+        raise ValueError(f"{key} has {len(own)} entries, the arm {len(out)} joints")
+    for j, v in enumerate(own):
+        if v is not None:
+            out[j] = pick(out[j], float(v))
+    return out
+
+
 class DifferentialIK:
     """IK for one arm.
 
@@ -160,10 +188,12 @@ class DifferentialIK:
         if limits.n_joints != self.n:
             raise ValueError(f"limits have {limits.n_joints} joints, the arm model {self.n}")
         margin = self.config.position_margin_rad
-        self._q_min = limits.position_min_rad + margin
-        self._q_max = limits.position_max_rad - margin
+        self._q_min = _tighter(limits.position_min_rad, self.config.position_min_rad, np.maximum, "ik.position_min_rad") + margin
+        self._q_max = _tighter(limits.position_max_rad, self.config.position_max_rad, np.minimum, "ik.position_max_rad") - margin
         if np.any(self._q_min > self._q_max):
-            raise ValueError(f"position_margin_rad={margin} leaves an empty range for some joint")
+            bad = [int(j) for j in np.flatnonzero(self._q_min > self._q_max)]
+            raise ValueError(f"position_margin_rad={margin} and ik.position_min_rad/max_rad leave an empty range "
+                             f"for joint(s) {bad}")  # fmt: skip
         self._v_max = limits.velocity_max_rad_s.copy()
         cfg = self.config
         if cfg.posture_rad is not None:

@@ -233,6 +233,48 @@ def test_unreachable_target_is_reported(robots):
     assert out.status is IKStatus.UNREACHABLE
 
 
+@pytest.mark.parametrize(("name", "joint", "stretched"), [("piper", 2, -2.756), ("realman", 3, 0.0), ("aloha", 2, 0.172)])
+def test_reaching_out_of_range_the_ik_keeps_the_elbow_on_its_side(robots, name, joint, stretched):
+    """A target 1 m beyond the reach: without the robot file's own bound on the elbow joint the
+    IK stretched the elbow onto its singularity or through it into the mirror elbow (in the
+    control loop: all three arms, which then never followed the hand back); with it, the elbow
+    stops short, and a target back home is reached again."""
+    ik, loaded = _ik(robots, name)
+    home = np.array(loaded.config.home_rad)
+    T = ik.forward(home)
+    out = IKOutput(ik.n)
+    q, dt = home.copy(), loaded.config.dt_s
+    far = T.translation + np.array([1.0, 0.0, 0.0])
+    elbow = []
+    for _ in range(400):
+        ik.solve(far, T.rotation, q, dt, out)
+        q = out.q_rad.copy()
+        elbow.append(q[joint])
+    assert min(elbow) > stretched + 0.05, f"{name}: elbow joint {joint} at {min(elbow):.3f} rad"
+    _, q = _run_to_convergence(ik, T.translation, T.rotation, q, dt, out, max_ticks=2000)
+    assert np.linalg.norm(ik.forward(q).translation - T.translation) < 1e-3
+    unbounded = ik.config.model_copy(update={"position_min_rad": None})
+    free = DifferentialIK(loaded.description.pinocchio_arm("left"), loaded.arm_specs["left"].limits, unbounded)
+    q = home.copy()
+    for _ in range(400):
+        free.solve(far, T.rotation, q, dt, out)
+        q = out.q_rad.copy()
+    # Unbounded, it stretches the elbow onto the singularity (Realman: stops there) or through it.
+    assert q[joint] < stretched + 0.01, f"{name}: the unbounded IK kept the elbow at {q[joint]:.3f}; is the bound still needed?"
+
+
+def test_the_ik_bounds_must_fit_the_arm(robots):
+    loaded = robots["piper"]
+    arm, limits = loaded.description.pinocchio_arm("left"), loaded.arm_specs["left"].limits
+    with pytest.raises(ValueError, match="ik.position_min_rad has 3 entries, the arm 6 joints"):
+        DifferentialIK(arm, limits, IKConfig(position_min_rad=[None, None, -2.7]))
+    with pytest.raises(ValueError, match=r"empty range for joint\(s\) \[2\]"):
+        DifferentialIK(arm, limits, IKConfig(position_min_rad=[None, None, -0.5, None, None, None],
+                                             position_max_rad=[None, None, -0.6, None, None, None]))
+    with pytest.raises(Exception, match="finite numbers or null"):
+        IKConfig(position_max_rad=[None, float("nan")])
+
+
 def test_limited_status_during_a_velocity_bound_jump(robots):
     ik, loaded = _ik(robots, "piper")
     q = np.array(loaded.config.home_rad)

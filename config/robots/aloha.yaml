@@ -66,3 +66,7 @@ safety:
 ik:
   max_iterations: 1
   position_margin_rad: 0.02
+  # The elbow stretches straight at 0.172 rad (a singularity); reaching for a target out of
+  # range, the IK went through it (to -1.33) and the arm, halted at the singularity band, never
+  # followed the hand back. The IK keeps to the home side (elbow 1.16).
+  position_min_rad: [null, null, 0.27, null, null, null]

@@ -43,3 +43,8 @@ safety:
 ik:
   max_iterations: 1
   position_margin_rad: 0.02
+  # The elbow stretches straight at J3 = -2.756 rad (a singularity); past it the elbow bends the
+  # other way. Reaching for a target out of range, the IK went through it to J3's limit and could
+  # not come back: the arm stayed at its workspace wall while the hand returned. The IK keeps to
+  # the home side (the arm's own limit stays the firmware's; the singularity band slows it there).
+  position_min_rad: [null, null, -2.70, null, null, null]

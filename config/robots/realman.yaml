@@ -44,3 +44,7 @@ ik:
   position_margin_rad: 0.02
   posture_gain_per_s: 2.0
   posture_rad: [0.0, 0.0, 0.0, 1.8, 0.0, 1.0, 0.0]   # = home; the straight-up zero pose is singular
+  # The elbow stretches straight at J4 = 0 (a singularity); reaching for a target out of range,
+  # the IK went through it to the mirror elbow (J4 -1.8) and the arm, halted at the singularity
+  # band, never followed the hand back. The IK keeps to the home side.
+  position_min_rad: [null, null, null, 0.12, null, null, null]

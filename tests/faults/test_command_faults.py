@@ -110,6 +110,33 @@ def test_an_unreachable_target_ends_at_the_edge_of_reach_within_the_limits(make_
     rig.assert_nothing_unsafe_was_sent()
 
 
+def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig):
+    """The hand goes 1 m out in front (far out of reach) and comes back to where it started.
+    The IK once reached through the PIPER's stretched-elbow singularity (J3 = -2.756 rad) to
+    the mirror elbow, at J3's limit, from where it could not come back: the arm stayed at its
+    workspace wall, 29 cm from the hand. (Realman and ALOHA did the same in lock-step; their
+    robot files bound their IKs likewise. In real time the Realman is then still held at its
+    singularity band: see the README.)"""
+    rig = make_rig()
+    p, quat = rig.home_tcp("left")
+    x = np.array([1.0, 0.0, 0.0])
+
+    def out_and_back(t: float) -> tuple[np.ndarray, np.ndarray]:
+        s = 0.5 * min(t, 2.0) - 0.5 * min(max(t - 3.0, 0.0), 2.0)  # out 2 s, hold 1 s, back 2 s
+        return p + s * x, quat
+
+    rig.engage({"left": out_and_back})
+    rig.wait(5.0)
+    assert rig.wait_until(lambda: np.linalg.norm(rig.tcp("left", rig.physics_q("left")) - p) < 0.01, 4.0), (
+        f"TCP {np.round(rig.tcp('left', rig.physics_q('left')) - p, 3)} m from the hand; q {np.round(rig.physics_q('left'), 3)}, "
+        f"IK {np.round(rig.runtime.channels['left'].q_target, 3)}, events "
+        f"{sorted({e.kind.value for e in rig.runtime.monitor.events})}")
+    j3 = [s.q_rad["left"][2] for s in rig.samples]
+    assert min(j3) > -2.756, f"J3 reached {min(j3):.3f} rad"  # never past the stretched elbow
+    assert rig.runtime.monitor.book.category is StopCategory.NONE
+    rig.assert_nothing_unsafe_was_sent()
+
+
 def test_a_hand_leaving_the_workspace_box_halts_the_tcp_at_its_wall(make_rig, robots):
     from safety import WorkspaceConfig
 
