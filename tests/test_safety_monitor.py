@@ -358,3 +358,21 @@ def test_the_look_ahead_is_the_rest_point_after_one_step_and_a_jerk_limited_brak
     near = monitor._lookahead("left", np.zeros(3), np.full(3, 0.0002))  # within a step from rest
     far = monitor._lookahead("left", np.zeros(3), np.full(3, 1.0))
     assert np.all(0.0002 < near) and np.all(near < far)
+
+
+def test_a_velocity_limit_event_reports_the_speed_the_request_asked_for():
+    """The event's value is the request's speed from where the arm was (what the filter judged),
+    not the gap left after the limited step, which understated it by the arm's own speed."""
+    monitor = _monitor()
+    q, v, targets = 0.0, 0.0, []
+    for _ in range(60):  # accelerating at 2 rad/s^2 towards 3 rad/s, over the 2 rad/s limit
+        v = min(3.0, v + 2.0 * DT)
+        q += v * DT
+        targets.append([q, 0.0, 0.0])
+    out = _run(monitor, targets)
+    events = [e for e in monitor.events if e.kind is SafetyEventKind.VELOCITY_LIMIT]
+    assert events, [e.kind.value for e in monitor.events]
+    k = round(events[0].stamp_s / DT)
+    asked = (targets[k][0] - out[k - 1][0]) / DT
+    assert events[0].joint == 0 and events[0].limit == 2.0
+    assert events[0].value == pytest.approx(asked, rel=1e-9), (events[0], asked)
