@@ -115,8 +115,8 @@ def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig):
     The IK once reached through the PIPER's stretched-elbow singularity (J3 = -2.756 rad) to
     the mirror elbow, at J3's limit, from where it could not come back: the arm stayed at its
     workspace wall, 29 cm from the hand. (Realman and ALOHA did the same in lock-step; their
-    robot files bound their IKs likewise. In real time the Realman is then still held at its
-    singularity band: see the README.)"""
+    robot files bound their IKs likewise. In real time the Realman then still creeps, its
+    smoother and the monitor's jerk filter undoing each other: see the README.)"""
     rig = make_rig()
     p, quat = rig.home_tcp("left")
     x = np.array([1.0, 0.0, 0.0])
