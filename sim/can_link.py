@@ -159,6 +159,7 @@ class CanLinkHub(can.BusABC):
         self._server = socket.create_server((host, port))
         self._server.settimeout(0.2)
         self._clients: list[socket.socket] = []
+        self._send_locks: dict[socket.socket, threading.Lock] = {}  # one writer at a time per client
         self._lock = threading.Lock()
         self._rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -186,6 +187,7 @@ class CanLinkHub(can.BusABC):
             sock.settimeout(_CLIENT_SEND_TIMEOUT_S)
             with self._lock:
                 self._clients.append(sock)
+                self._send_locks[sock] = threading.Lock()
             t = threading.Thread(target=self._read, args=(sock,), name=f"canlink-client-{self._channel}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -215,10 +217,11 @@ class CanLinkHub(can.BusABC):
 
     def _fan_out(self, frames: bytes, skip: socket.socket | None = None) -> None:
         with self._lock:
-            clients = [c for c in self._clients if c is not skip]
-        for client in clients:
+            clients = [(c, self._send_locks[c]) for c in self._clients if c is not skip]
+        for client, lock in clients:
             try:
-                client.sendall(frames)
+                with lock:  # the device's thread and other clients' readers both write here
+                    client.sendall(frames)
             except OSError as err:  # gone, or not reading for a second: off the bus
                 self._drop(client, err)
 
@@ -227,6 +230,7 @@ class CanLinkHub(can.BusABC):
             if sock not in self._clients:
                 return
             self._clients.remove(sock)
+            self._send_locks.pop(sock, None)
             if err is not None:
                 self.dropped_clients += 1
         if err is not None:
@@ -258,6 +262,7 @@ class CanLinkHub(can.BusABC):
         self._server.close()
         with self._lock:
             clients, self._clients = self._clients, []
+            self._send_locks.clear()
         for c in clients:
             try:
                 c.shutdown(socket.SHUT_RDWR)
