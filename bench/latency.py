@@ -55,6 +55,7 @@ from controller.ros_msgs import JoyInput, encode_joy, encode_pose_stamped  # noq
 from controller.service import RobotService  # noqa: E402
 from drivers import Pose  # noqa: E402
 from policies.transport import peer_config  # noqa: E402
+from sim.devices import free_base_port  # noqa: E402
 
 JOINT_TARGET_IDS = (0x155,)
 
@@ -123,9 +124,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     })  # fmt: skip
     sim = None
     if devices == "external":
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            base = 20000 + sock.getsockname()[1] % 20000
+        base = free_base_port(len(robot.arm_specs))
         service = service.model_copy(update={"virtual": service.virtual.model_copy(
             update={"base_port": base, "link_dir": str(tmp)})})  # fmt: skip
         sim = _start_sim(robot.config.robot, service.virtual)

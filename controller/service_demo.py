@@ -49,6 +49,7 @@ import zenoh
 
 from drivers import Pose
 from policies.transport import peer_config
+from sim.devices import free_base_port
 from sim.expert_path import square_path
 from sim.operator import OperatorProficiency, SimulatedOperator
 
@@ -129,27 +130,10 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _free_base_port(n_arms: int) -> int:
-    """A base port whose ``adaptor sim`` ports (``base + 10 i`` and the next, per arm) are free
-    on 127.0.0.1 now; drawn from 20000-59999 so that two demos rarely try the same one."""
-    rng = np.random.default_rng()
-    for _ in range(50):
-        base = int(rng.integers(2000, 6000)) * 10
-        ports = [base + 10 * i + k for i in range(n_arms) for k in (0, 1)]
-        try:
-            for port in ports:
-                with socket.socket() as s:
-                    s.bind(("127.0.0.1", port))
-        except OSError:
-            continue
-        return base
-    raise RuntimeError("no free range of 127.0.0.1 ports for adaptor sim")
-
-
 def _start_devices(service_path: Path, work: Path, n_arms: int, timeout_s: float) -> tuple[subprocess.Popen, int]:
     """``adaptor sim`` for the service file's robot in its own process, its log in ``work``;
     returns once it says it is ready (its base port with it)."""
-    base = _free_base_port(n_arms)
+    base = free_base_port(n_arms)
     cmd = [sys.executable, "-m", "controller.cli", "sim", "--config", str(service_path), "--base-port", str(base),
            "--link-dir", str(work)]  # fmt: skip
     log_path = work / "sim.log"

@@ -384,11 +384,10 @@ class SafetyMonitor:
             if arm not in q_next:  # non-finite, or holding
                 out[arm] = self._stop(arm, now_s)
                 continue
-            q_before = f.q_rad.copy()  # what a limited request's velocity is judged from
             res = f.step(cmd.position_rad, speed_scale=scales[arm])
             self._limited[arm] = res.limited
             if res.limited:
-                self._limit_events(arm, cmd.position_rad, res.reasons, now_s, q_before, scales[arm])
+                self._limit_events(arm, cmd.position_rad, res.reasons, now_s, scales[arm])
             else:
                 for _, kind in _REASON_KIND:
                     self._episode(arm, kind, False, now_s)
@@ -435,8 +434,7 @@ class SafetyMonitor:
         self._gripper[arm] = value
         return value
 
-    def _limit_events(self, arm: str, requested: np.ndarray, reasons: np.ndarray, now_s: float,
-                      q_before: np.ndarray, scale: float) -> None:  # fmt: skip
+    def _limit_events(self, arm: str, requested: np.ndarray, reasons: np.ndarray, now_s: float, scale: float) -> None:
         lim = self.specs[arm].limits
         f = self.filters[arm]
         for bit, kind in _REASON_KIND:
@@ -449,10 +447,11 @@ class SafetyMonitor:
                 value, limit = float(requested[j]), float(lim.position_max_rad[j] if requested[j] > 0 else lim.position_min_rad[j])
                 what = f"target {value:.4f} rad beyond the envelope (margin {self.config.position_margin_rad:g} rad)"
             elif kind is SafetyEventKind.VELOCITY_LIMIT:
-                # From the position before this tick's step (after it, the difference is what
-                # is left of the request, not its speed); the limit is the one in force (lowered
-                # while a singularity, proximity or workspace check slows the arm).
-                value, limit = float((requested[j] - q_before[j]) / self.dt_s), float(lim.velocity_max_rad_s[j] * scale)
+                # From the position before this tick's step, q - v dt (after it, the difference
+                # is what is left of the request, not its speed); the limit is the one in force
+                # (lowered while a singularity, proximity or workspace check slows the arm).
+                value = float((requested[j] - f.q_rad[j]) / self.dt_s + f.v_rad_s[j])
+                limit = float(lim.velocity_max_rad_s[j] * scale)
                 what = ("requested velocity, or what its acceleration would still add to it, over the limit"
                         + (f" (scaled by {scale:.2f})" if scale < 1.0 else ""))
             elif kind is SafetyEventKind.ACCELERATION_LIMIT:

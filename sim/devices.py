@@ -26,6 +26,8 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import random
+import socket
 import tempfile
 from dataclasses import dataclass, field
 from collections.abc import Mapping
@@ -94,6 +96,28 @@ def _vcan(index: int) -> str | None:
 
 def _link_path(robot_name: str, arm: str, link_dir: str | None) -> str:
     return os.path.join(link_dir or tempfile.gettempdir(), f"adaptor-{robot_name}-{arm}.tty")
+
+
+def free_base_port(n_arms: int, *, tries: int = 50) -> int:
+    """A ``base_port`` whose :func:`external_endpoint` ports for ``n_arms`` arms (``base +
+    10 i`` and the next) can all be bound on 127.0.0.1 now; drawn at random from 20000-59990
+    so that two runs on one machine rarely try the same one.
+
+    Raises:
+        OSError: no such range found in ``tries`` draws.
+    """
+    rng = random.Random()
+    for _ in range(tries):
+        base = 10 * rng.randrange(2000, 6000)
+        try:
+            for i in range(n_arms):
+                for k in (0, 1):
+                    with socket.socket() as s:
+                        s.bind(("127.0.0.1", base + _PORTS_PER_ARM * i + k))
+        except OSError:
+            continue
+        return base
+    raise OSError(f"no free range of 127.0.0.1 ports for {n_arms} virtual arms in {tries} draws")
 
 
 def external_endpoint(

@@ -5,7 +5,6 @@ through each protocol follows the operator's square."""
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
@@ -22,7 +21,7 @@ from drivers import DriverInitError
 from drivers.piper import PiperArm
 from drivers.realman import RealmanArm
 from drivers.viperx import ViperXArm
-from sim.devices import external_endpoint, start_virtual_devices
+from sim.devices import external_endpoint, free_base_port, start_virtual_devices
 from sim.operator import OperatorProficiency
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,14 +45,6 @@ def _tolerant(loaded):  # noqa: ANN001, ANN202
                                                      "max_feedback_loss": 0.9})  # fmt: skip
     return type(loaded)(loaded.path, loaded.config.model_copy(update={"safety": safety}), loaded.description,
                         loaded.arm_specs, loaded.buses)  # fmt: skip
-
-
-def _free_base_port() -> int:
-    """A port with (very likely) a free run of 20 above it."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return min(port, 65000 - 20)
 
 
 def _check(report, robot: str) -> None:
@@ -92,7 +83,7 @@ def test_virtual_runtime_uses_the_protocol_drivers_and_their_counters(robots, se
 @pytest.fixture
 def sim_process(request, tmp_path) -> Iterator[tuple[str, VirtualDevicesConfig]]:
     robot = request.param
-    virtual = VirtualDevicesConfig(base_port=_free_base_port(), link_dir=str(tmp_path))
+    virtual = VirtualDevicesConfig(base_port=free_base_port(2), link_dir=str(tmp_path))
     cmd = [sys.executable, "-m", "controller.cli", "sim", "--robot", robot, "--base-port", str(virtual.base_port),
            "--link-dir", str(tmp_path), "--seconds", "120"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -127,7 +118,7 @@ def test_teleop_against_adaptor_sim_in_another_process(robots, service, sim_proc
 
 @pytest.mark.parametrize("robot", sorted(DRIVER_OF))
 def test_external_without_a_sim_fails_naming_the_endpoint(robots, service, tmp_path, robot):
-    virtual = VirtualDevicesConfig(base_port=_free_base_port(), link_dir=str(tmp_path))
+    virtual = VirtualDevicesConfig(base_port=free_base_port(2), link_dir=str(tmp_path))
     service = service.model_copy(update={"virtual": virtual})
     runtime = None
     with pytest.raises(DriverInitError) as err:
