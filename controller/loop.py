@@ -269,7 +269,7 @@ class ControlLoop:
                 # where the source left it instead of moving back (and letting go of an object).
                 f = self.monitor.filters[arm]
                 channel = self.channels[arm]
-                channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)  # the idle hold takes q_target from it
+                channel.smoother.reset(*f.continuation())  # the idle hold takes q_target from it
                 sent = self.commands.get(arm)
                 if sent is not None and sent.gripper_position_m is not None:
                     channel.gripper_target_m = sent.gripper_position_m
@@ -434,8 +434,7 @@ class ControlLoop:
                 channel = self.channels[name]
                 if stopped and channel.state is not TeleopState.IDLE:
                     channel.disengage()
-                f = monitor.filters[name]
-                channel.smoother.reset(f.q_rad, f.v_rad_s, f.a_rad_s2)
+                channel.smoother.reset(*monitor.filters[name].continuation())
         self.commands = commands  # published whole: another thread never sees a tick's half
         for name, arm in self.arms.items():
             if monitor.should_disable(name):

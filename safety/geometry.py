@@ -790,17 +790,27 @@ class WorkspaceBox:
         """``p`` (3,) [m] inside or on the box."""
         return self.outside_m(p) == 0.0
 
-    def decide(self, p_now: np.ndarray, p_next: np.ndarray) -> ScaleDecision:
+    def decide(self, p_now: np.ndarray, p_next: np.ndarray, p_step: np.ndarray | None = None) -> ScaleDecision:
         """Halt when the next TCP ``p_next`` is outside and further out than ``p_now`` ([m]);
-        moving within the box or back towards it is allowed."""
+        moving within the box or back towards it is allowed.
+
+        ``p_step`` is the TCP after this tick's step, before braking (``p_next`` is where the
+        arm would come to rest). Outside and further out than ``p_now``, the step itself leaves
+        the box, and it is halted too. Each joint brakes on its own, so the TCP's path to the
+        rest point can rise before it falls. Judging the rest point alone let a hand held 9 cm
+        beyond the PIPER's wall walk the commanded TCP out a few hundredths of a millimetre
+        per tick, 4-10 mm in all (lock-step, hand at 15 cm/s).
+        """
         out_now = self.outside_m(p_now)
         out_next = self.outside_m(p_next)
-        if not (math.isfinite(out_now) and math.isfinite(out_next)):
+        out_step = 0.0 if p_step is None else self.outside_m(p_step)
+        if not (math.isfinite(out_now) and math.isfinite(out_next) and math.isfinite(out_step)):
             return ScaleDecision(0.0, True, ScaleReason.HALT_FOR_WORKSPACE, math.nan, 0.0, "non-finite TCP position")
-        if out_next > 0.0 and out_next > out_now + _DECREASE_TOL_M:
-            return ScaleDecision(
-                0.0, True, ScaleReason.HALT_FOR_WORKSPACE, out_next, 0.0,
-                f"TCP would leave the workspace by {out_next * 1e3:.1f} mm (now {out_now * 1e3:.1f} mm out) "
-                f"at {np.round(p_next, 4).tolist()}; box {self.min_xyz_m.tolist()} .. {self.max_xyz_m.tolist()}",
-            )
+        for out, p, what in ((out_next, p_next, "would leave the workspace"), (out_step, p_step, "would step out of the workspace")):
+            if out > 0.0 and out > out_now + _DECREASE_TOL_M:
+                return ScaleDecision(
+                    0.0, True, ScaleReason.HALT_FOR_WORKSPACE, out, 0.0,
+                    f"TCP {what} by {out * 1e3:.2f} mm (now {out_now * 1e3:.2f} mm out) "
+                    f"at {np.round(p, 4).tolist()}; box {self.min_xyz_m.tolist()} .. {self.max_xyz_m.tolist()}",
+                )
         return ScaleDecision(1.0, False, ScaleReason.NONE, out_next, 0.0)

@@ -245,6 +245,23 @@ class JointLimitFilter:
         """(n,) last finite-difference acceleration (a copy) [rad/s^2]."""
         return self._state[_k.S_A_FD].copy()
 
+    def continuation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q, v, a): the state a planner should continue the emitted stream from, at its last
+        sample [rad, rad/s, rad/s^2].
+
+        The backward differences date from half a step (``v``) and a step (``a``) before the
+        last sample. A planner restarted from them as if they were the state at that sample
+        (Ruckig after the monitor changed a command) produced a next sample whose third
+        difference jumps by ``a / (2 dt)``: over the jerk limit from ~0.6 rad/s^2 on at 5 ms,
+        so it was limited again, restarted again, and the arm crept (a Realman, 30 cm from the
+        hand, for good). Half a step of ``a`` on ``v`` puts the velocity at the sample (kept
+        within the velocity limit).
+        """
+        st = self._state
+        v_max = self.limits.velocity_max_rad_s
+        v = np.clip(st[_k.S_V_FD] + 0.5 * self.dt_s * st[_k.S_A_FD], -v_max, v_max)
+        return st[_k.S_Q].copy(), v, st[_k.S_A_FD].copy()
+
     def at_rest(self, tol_rad_s: float = 1e-6) -> bool:
         """Every joint has ``|v| <= tol`` and ``|a| dt <= tol`` (no velocity change pending)."""
         v = self._state[_k.S_V_FD]

@@ -453,10 +453,11 @@ def state_viable(state: np.ndarray, params: np.ndarray, dt_s: float, tol: float,
 @njit(cache=True)
 def lookahead_rest(
     q_now: np.ndarray, q_request: np.ndarray, v: np.ndarray, a: np.ndarray, max_step: np.ndarray,
-    a_max: np.ndarray, j_max: np.ndarray, dt_s: float, out: np.ndarray,
+    a_max: np.ndarray, j_max: np.ndarray, dt_s: float, out: np.ndarray, step_out: np.ndarray,
 ) -> None:
     """Per joint, where the arm comes to rest if it takes one step towards ``q_request`` and
-    then brakes (``SafetyMonitor._lookahead``; all (n,) arrays, rad and s). Written into ``out``.
+    then brakes (``SafetyMonitor._lookahead``; all (n,) arrays, rad and s). Written into ``out``;
+    the configuration after the step alone into ``step_out``.
 
     The step is at most ``max_step`` and at most the speed reachable next tick,
     ``(|v| + a_max dt) dt``. Braking from the step's speed ``w``: while still accelerating
@@ -465,6 +466,7 @@ def lookahead_rest(
     for j in range(q_now.shape[0]):
         reach = min(max_step[j], (abs(v[j]) + a_max[j] * dt_s) * dt_s)
         step = min(max(q_request[j] - q_now[j], -reach), reach)
+        step_out[j] = q_now[j] + step
         if step > 0.0:
             direction = 1.0
         elif step < 0.0:

@@ -42,6 +42,8 @@ from .limits_kernels import lookahead_rest
 
 __all__ = ["ArmSafety", "EngagementRefused", "ImplausibleFeedback", "SafetyMonitor", "SafetyStatus", "ScaleProvider"]
 
+_EPISODE_RELEASE_S = 0.1
+"""How long a condition must stay off before its episode ends and a new start is a new event."""
 _SEVERITY = {FaultSeverity.PROTECTIVE: StopCategory.PROTECTIVE_STOP, FaultSeverity.EMERGENCY: StopCategory.ESTOP}
 _REASON_KIND = (
     (FilterReason.POSITION, SafetyEventKind.POSITION_LIMIT),
@@ -67,6 +69,8 @@ class ScaleProvider(Protocol):
     arm it has an opinion on, ``(scale in [0, 1], kind, value, limit, detail)``. A provider with
     a true ``cartesian_only`` attribute is asked only about arms driven by Cartesian commands
     (teleop's IK), not about arms a joint-space source drives (:meth:`SafetyMonitor.set_joint_space`).
+    One with a true ``uses_step`` attribute also gets ``q_step``, each arm's configuration after
+    this tick's step towards its request, before braking (``q_next`` is where braking ends).
     """
 
     def scales(
@@ -151,7 +155,7 @@ class SafetyMonitor:
         self._believable = {name: (spec.limits.position_min_rad - tol, spec.limits.position_max_rad + tol)
                             for name, spec in specs.items()}  # fmt: skip
         self._limited: dict[str, bool] = {name: False for name in specs}
-        self._episodes: set[tuple[str, SafetyEventKind]] = set()
+        self._episodes: dict[tuple[str, SafetyEventKind], float] = {}  # -> when last on [s]
         self._warned: dict[str, set[str]] = {name: set() for name in specs}
         self._disabled: set[str] = set()
         self._estop_request: str | None = None
@@ -357,6 +361,7 @@ class SafetyMonitor:
     def _checked(self, commands: Mapping[str, JointCommand], now_s: float) -> dict[str, JointCommand]:
         q_now = {arm: f.q_rad for arm, f in self.filters.items()}  # every arm: the checks see the whole robot
         q_next: dict[str, np.ndarray] = {}
+        q_step: dict[str, np.ndarray] = {}
         out: dict[str, JointCommand] = {}
         for arm, cmd in commands.items():
             if not cmd.is_finite():
@@ -365,7 +370,7 @@ class SafetyMonitor:
                 continue
             self._episode(arm, SafetyEventKind.NON_FINITE_COMMAND, False, now_s)
             if self._hold[arm] is None:
-                q_next[arm] = self._lookahead(arm, q_now[arm], cmd.position_rad)
+                q_next[arm], q_step[arm] = self._lookahead(arm, q_now[arm], cmd.position_rad)
         scales = {arm: self._ramp(arm, now_s) for arm in commands}
         if q_next:
             cartesian = {a: q for a, q in q_next.items() if a not in self.joint_space} if self.joint_space else q_next
@@ -373,7 +378,9 @@ class SafetyMonitor:
                 asked = cartesian if getattr(provider, "cartesian_only", False) else q_next
                 if not asked:
                     continue
-                for arm, (scale, kind, value, limit, detail) in provider.scales(q_now, asked).items():
+                found = provider.scales(q_now, asked, q_step) if getattr(provider, "uses_step", False) \
+                    else provider.scales(q_now, asked)  # fmt: skip
+                for arm, (scale, kind, value, limit, detail) in found.items():
                     if arm in scales:
                         slowed = scale < 1.0
                         self._episode(arm, kind, slowed, now_s, -1, value, limit, detail)
@@ -402,9 +409,10 @@ class SafetyMonitor:
         return out
 
     # -- helpers -----------------------------------------------------------------------------
-    def _lookahead(self, arm: str, q_now: np.ndarray, q_request: np.ndarray) -> np.ndarray:
-        """Where the arm would come to rest if it took this tick's step towards the request and
-        then braked: the configuration the singularity, proximity and workspace checks judge.
+    def _lookahead(self, arm: str, q_now: np.ndarray, q_request: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rest, step): where the arm would come to rest if it took this tick's step towards
+        the request and then braked, the configuration the singularity, proximity and workspace
+        checks judge; and where that step alone takes it (the workspace check judges it too).
 
         Judging the far request itself (a policy's jump) would halt motion that is nowhere near
         a hazard; judging only the next step would start slowing too late to stop in the band.
@@ -414,10 +422,10 @@ class SafetyMonitor:
         """
         lim = self.specs[arm].limits
         f = self.filters[arm]
-        out = np.empty_like(q_now)
+        rest, step = np.empty_like(q_now), np.empty_like(q_now)
         lookahead_rest(q_now, q_request, f.v_rad_s, f.a_rad_s2, self._max_step[arm], lim.acceleration_max_rad_s2,
-                       lim.jerk_max_rad_s3, self.dt_s, out)  # fmt: skip
-        return out
+                       lim.jerk_max_rad_s3, self.dt_s, rest, step)  # fmt: skip
+        return rest, step
 
     def _ramp(self, arm: str, now_s: float) -> float:
         if now_s >= self._ramp_until[arm]:
@@ -464,13 +472,20 @@ class SafetyMonitor:
 
     def _episode(self, arm: str, kind: SafetyEventKind, on: bool, now_s: float, joint: int = -1,
                  value: float = 0.0, limit: float = 0.0, detail: str = "") -> None:
-        """Record an event when a condition starts (not every tick it lasts)."""
+        """Record an event when a condition starts (not every tick it lasts).
+
+        An episode ends once the condition has stayed off for ``_EPISODE_RELEASE_S``: an arm held
+        at a workspace wall or a band's edge is slowed on one tick and free on the next, and
+        ending the episode on each free tick recorded one event per tick, pushing everything
+        else out of the event ring."""
         key = (arm, kind)
-        if on and key not in self._episodes:
-            self._episodes.add(key)
-            self.book.record(SafetyEvent(now_s, arm, kind, joint, value, limit, detail))
-        elif not on:
-            self._episodes.discard(key)
+        episodes = self._episodes
+        if on:
+            if key not in episodes:
+                self.book.record(SafetyEvent(now_s, arm, kind, joint, value, limit, detail))
+            episodes[key] = now_s
+        elif key in episodes and now_s - episodes[key] > _EPISODE_RELEASE_S:
+            del episodes[key]
 
     def _watch_feedback(self, arm: str, state: JointState, now_s: float) -> None:
         """Stale feedback, and the share of the expected feedback missing over the recent window.

@@ -71,6 +71,9 @@ class ProximityScale:
 class WorkspaceScale:
     """Halts a TCP about to leave (or go further out of) its arm's box."""
 
+    uses_step = True
+    """:meth:`scales` also gets each arm's configuration after this tick's step (``q_step``)."""
+
     def __init__(self, description: RobotDescription, boxes: Mapping[str, WorkspaceBox]) -> None:
         self.boxes = dict(boxes)
         self._arms = {arm: description.pinocchio_arm(arm) for arm in self.boxes}
@@ -81,8 +84,10 @@ class WorkspaceScale:
         pin.forwardKinematics(p.model, data, q)
         return pin.updateFramePlacement(p.model, data, p.tcp_frame_id).translation.copy()
 
-    def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
-        return _out({arm: box.decide(self._tcp(arm, q_now[arm]), self._tcp(arm, q_next[arm]))
+    def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray],
+               q_step: Mapping[str, np.ndarray] | None = None) -> Scales:  # fmt: skip
+        return _out({arm: box.decide(self._tcp(arm, q_now[arm]), self._tcp(arm, q_next[arm]),
+                                     None if q_step is None else self._tcp(arm, q_step[arm]))
                      for arm, box in self.boxes.items() if arm in q_next}, SafetyEventKind.WORKSPACE)  # fmt: skip
 
 

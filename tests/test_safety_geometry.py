@@ -431,6 +431,25 @@ class TestWorkspaceBox:
         assert (decision.reason is ScaleReason.HALT_FOR_WORKSPACE) is halt
 
     @pytest.mark.parametrize(
+        ("now", "step", "rest", "halt"),
+        [
+            # outside; braking would end closer in, but this tick's step goes further out
+            ((0.65, 0.0, 0.3), (0.651, 0.0, 0.3), (0.64, 0.0, 0.3), True),
+            ((0.59, 0.0, 0.3), (0.601, 0.0, 0.3), (0.595, 0.0, 0.3), True),  # the step leaves the box
+            ((0.65, 0.0, 0.3), (0.649, 0.0, 0.3), (0.64, 0.0, 0.3), False),  # stepping back in
+            ((0.65, 0.0, 0.3), (0.65, 0.01, 0.3), (0.65, 0.02, 0.3), False),  # sliding along, outside
+            ((0.3, 0.0, 0.3), (0.31, 0.0, 0.3), (0.32, 0.0, 0.3), False),  # inside throughout
+        ],
+    )
+    def test_a_step_that_goes_further_out_halts_whatever_the_rest_point(self, now, step, rest, halt):
+        """Each joint brakes on its own, so the TCP's path to the rest point can rise before it
+        falls: judging the rest point alone let the commanded TCP walk out of the box."""
+        decision = self.BOX.decide(np.array(now), np.array(rest), np.array(step))
+        assert decision.halt is halt and decision.scale == (0.0 if halt else 1.0)
+        if halt:
+            assert "out of the workspace" in decision.detail or "leave the workspace" in decision.detail
+
+    @pytest.mark.parametrize(
         ("lo", "hi"), [((0, 0, 0), (1, 1, 0)), ((0, 0), (1, 1)), ((0, 0, np.nan), (1, 1, 1))]
     )
     def test_bad_corners_raise(self, lo, hi):

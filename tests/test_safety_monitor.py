@@ -324,7 +324,7 @@ def test_a_write_that_fails_is_an_estop_even_when_reads_work():
 
 def _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, dt):
     """The look-ahead in closed form, as numpy: one step towards the request at the speed the
-    arm can have next tick, then the jerk-limited braking distance from it."""
+    arm can have next tick, then the jerk-limited braking distance from it; (rest, step)."""
     reach = np.minimum(max_step, (np.abs(v) + a_max * dt) * dt)
     step = np.clip(q_request - q_now, -reach, reach)
     direction = np.sign(step)
@@ -333,7 +333,8 @@ def _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, dt):
     t1 = acc / j_max
     d1 = w * t1 + 0.5 * acc * t1 * t1 - j_max * t1**3 / 6.0
     w1 = w + acc * acc / (2.0 * j_max)
-    return q_now + step + direction * (d1 + w1 * w1 / (2.0 * a_max) + w1 * a_max / (2.0 * j_max))
+    rest = q_now + step + direction * (d1 + w1 * w1 / (2.0 * a_max) + w1 * a_max / (2.0 * j_max))
+    return rest, q_now + step
 
 
 def test_the_look_ahead_is_the_rest_point_after_one_step_and_a_jerk_limited_brake():
@@ -343,21 +344,24 @@ def test_the_look_ahead_is_the_rest_point_after_one_step_and_a_jerk_limited_brak
     n = 7
     a_max, j_max = rng.uniform(2.0, 20.0, n), rng.uniform(50.0, 3000.0, n)
     max_step = rng.uniform(1.0, 3.0, n) * DT
-    out = np.empty(n)
+    out, step = np.empty(n), np.empty(n)
     for _ in range(500):
         q_now = rng.uniform(-2.0, 2.0, n)
         q_request = q_now + rng.choice([0.0, 1e-4, 0.01, 1.0], n) * rng.choice([-1.0, 1.0], n)
         v, a = rng.uniform(-3.0, 3.0, n), rng.uniform(-20.0, 20.0, n)
-        lookahead_rest(q_now, q_request, v, a, max_step, a_max, j_max, DT, out)
-        np.testing.assert_allclose(out, _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, DT),
-                                   rtol=0, atol=1e-12)  # fmt: skip
+        lookahead_rest(q_now, q_request, v, a, max_step, a_max, j_max, DT, out, step)
+        rest_ref, step_ref = _lookahead_reference(q_now, q_request, v, a, max_step, a_max, j_max, DT)
+        np.testing.assert_allclose(out, rest_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(step, step_ref, rtol=0, atol=1e-15)
     # A request where the arm stands is judged where it stands; a step further out brakes further.
-    lookahead_rest(q_now, q_now, v, a, max_step, a_max, j_max, DT, out)
+    lookahead_rest(q_now, q_now, v, a, max_step, a_max, j_max, DT, out, step)
     np.testing.assert_array_equal(out, q_now)
+    np.testing.assert_array_equal(step, q_now)
     monitor = _monitor()
-    near = monitor._lookahead("left", np.zeros(3), np.full(3, 0.0002))  # within a step from rest
-    far = monitor._lookahead("left", np.zeros(3), np.full(3, 1.0))
+    near, near_step = monitor._lookahead("left", np.zeros(3), np.full(3, 0.0002))  # within a step from rest
+    far, far_step = monitor._lookahead("left", np.zeros(3), np.full(3, 1.0))
     assert np.all(0.0002 < near) and np.all(near < far)
+    assert np.all(0.0 < far_step) and np.all(far_step < far)  # the step stops short of the rest point
 
 
 def test_a_velocity_limit_event_reports_the_speed_the_request_asked_for():

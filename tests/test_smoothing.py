@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from controller.smoothing import JointSmoother, SmootherStatus
 from drivers import JointLimits
+from safety.limits import JointLimitFilter
 
 LIMITS = JointLimits(
     position_min_rad=np.full(6, -3.0),
@@ -118,3 +119,31 @@ def test_reset_clips_measured_velocity_to_the_limits():
     assert np.all(smoother.state.velocity_rad_s <= LIMITS.velocity_max_rad_s)
     assert smoother.step(np.zeros(6)) is not SmootherStatus.ERROR
 
+
+@pytest.mark.parametrize("name", ["piper", "realman"])
+def test_a_smoother_restarted_from_the_filters_continuation_passes_the_filter(robots, name):
+    """The loop restarts teleop's smoother from the safety filter's state whenever the monitor
+    changed a command. From the backward differences (``v`` half a step old, ``a`` a step old)
+    Ruckig's next sample had a third difference ``a / (2 dt)`` too large: the filter limited it
+    again, the loop restarted the smoother again, and a Realman crept 30 cm from the hand. From
+    :meth:`JointLimitFilter.continuation` the next sample passes."""
+    robot = robots[name]
+    spec, dt = robot.arm_specs["left"], robot.config.dt_s
+    home = np.array(robot.config.home_rad)
+    target = home + 0.8 * np.resize([1.0, -1.0], len(home))
+    limited = {"differences": 0, "continuation": 0}
+    restarts = range(5, 80, 5)  # during the acceleration, at speed and while braking
+    for how in limited:
+        for k_restart in restarts:
+            f = JointLimitFilter(spec.limits, dt, position_margin_rad=0.02)
+            sm = JointSmoother(spec.limits, dt)
+            f.reset(home)
+            sm.reset(home)
+            for _ in range(k_restart):
+                sm.step(target)
+                f.step(sm.state.position_rad)
+            sm.reset(*(f.continuation() if how == "continuation" else (f.q_rad, f.v_rad_s, f.a_rad_s2)))
+            sm.step(target)
+            limited[how] += f.step(sm.state.position_rad).limited
+    assert limited["differences"] == len(restarts)  # the old restart: every time
+    assert limited["continuation"] <= 2, limited  # (Realman: 2 of 15, at jerk changes)

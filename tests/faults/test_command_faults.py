@@ -110,14 +110,16 @@ def test_an_unreachable_target_ends_at_the_edge_of_reach_within_the_limits(make_
     rig.assert_nothing_unsafe_was_sent()
 
 
-def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig):
+@pytest.mark.parametrize("robot", ["piper", "realman"])
+def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig, robot):
     """The hand goes 1 m out in front (far out of reach) and comes back to where it started.
     The IK once reached through the PIPER's stretched-elbow singularity (J3 = -2.756 rad) to
     the mirror elbow, at J3's limit, from where it could not come back: the arm stayed at its
     workspace wall, 29 cm from the hand (this test fails without the robot file's bound).
-    The Realman and ALOHA did the same in lock-step; their robot files bound their IKs
-    likewise. In real time the Realman then sometimes still creeps: see the README."""
-    rig = make_rig()
+    The Realman did the same in lock-step; in real time it then sometimes crept, its smoother
+    and the monitor's jerk filter undoing each other every tick (fixed; the mechanism's own
+    test is in tests/test_smoothing.py)."""
+    rig = make_rig(robot)
     p, quat = rig.home_tcp("left")
     x = np.array([1.0, 0.0, 0.0])
 
@@ -131,8 +133,9 @@ def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig):
         f"TCP {np.round(rig.tcp('left', rig.physics_q('left')) - p, 3)} m from the hand; q {np.round(rig.physics_q('left'), 3)}, "
         f"IK {np.round(rig.runtime.channels['left'].q_target, 3)}, events "
         f"{sorted({e.kind.value for e in rig.runtime.monitor.events})}")
-    j3 = [s.q_rad["left"][2] for s in rig.samples]
-    assert min(j3) > -2.756, f"J3 reached {min(j3):.3f} rad"  # never past the stretched elbow
+    joint, stretched = {"piper": (2, -2.756), "realman": (3, 0.0)}[robot]  # home bends the elbow above these
+    bent = [s.q_rad["left"][joint] for s in rig.samples]
+    assert min(bent) > stretched, f"elbow joint {joint} reached {min(bent):.3f} rad"  # never past it
     assert rig.runtime.monitor.book.category is StopCategory.NONE
     rig.assert_nothing_unsafe_was_sent()
 
@@ -151,7 +154,11 @@ def test_a_hand_leaving_the_workspace_box_halts_the_tcp_at_its_wall(make_rig, ro
     z = [rig.tcp("left", s.q_rad["left"])[2] for s in rig.samples]
     assert max(z) <= home_z + 0.03 + 0.005  # at the wall, within tracking and braking
     assert max(z) > home_z + 0.02  # it did go up to it
-    assert any(e.kind is SafetyEventKind.WORKSPACE for e in rig.runtime.monitor.events)
+    walls = [e for e in rig.runtime.monitor.events if e.kind is SafetyEventKind.WORKSPACE and e.arm == "left"]
+    # Held at the wall the TCP is halted on one tick and free on the next, which once recorded
+    # an event per tick (57 here); now a new event only after 0.1 s free: the halt, and a few
+    # renewed pushes after the arm came to rest.
+    assert 1 <= len(walls) <= 8, [round(e.stamp_s, 3) for e in walls]
     rig.assert_nothing_unsafe_was_sent()
 
 
