@@ -1,10 +1,14 @@
 """Teleop latency through the service: a zenoh pose publish to the first CAN frame out.
 
     python bench/latency.py [--seconds 15] [--rate-hz 72] [--devices virtual|external]
+                            [--realtime off|loop|process] [--cpu-load N]
 
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
 python-can ``virtual`` channels; ``--devices external``: an ``adaptor sim`` process) with the
-product's safety defaults. The operator is its own process, as a headset PC is: a zenoh peer on
+product's safety defaults and its loop thread's scheduling (``loop.realtime``: SCHED_FIFO 50 when
+the OS grants it; ``--realtime off``: the normal scheduler; ``process``: the other threads
+SCHED_RR 40 as well), optionally under other programs' CPU load (``--cpu-load N`` busy
+processes). The operator is its own process, as a headset PC is: a zenoh peer on
 127.0.0.1 streaming PoseStamped (CDR) for the left arm at 72 Hz (a Quest's display rate;
 ``--rate-hz``) with the deadman held. Per pose:
 
@@ -25,7 +29,8 @@ poses do.
 
 Writes bench/results/latency.json: pose_to_bus_ms_p50, pose_to_bus_ms_p99, control_period_ms,
 zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms),
-operator_rate_hz, and the
+operator_rate_hz, loop_scheduling (what the loop's thread got), process_priority,
+cpu_load_processes, and the
 split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
 and drain_to_bus_ms_* (the tick's compute up to the frame).
 """
@@ -110,10 +115,15 @@ def _operator(op_port: int, seconds: float, prefix: str, rate_hz: float) -> None
     print(json.dumps(puts), flush=True)
 
 
-def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0) -> dict[str, float]:
+def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0,
+        realtime: str | None = None, cpu_load: int = 0) -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
     if stagger is not None:
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"stagger_input": stagger})})
+    if realtime is not None:  # off: the normal scheduler; loop: the loop's thread; process: every thread
+        rt = service.loop.realtime.model_copy(update={"priority": None if realtime == "off" else 50,
+                                                      "process_priority": 40 if realtime == "process" else None})
+        service = service.model_copy(update={"loop": service.loop.model_copy(update={"realtime": rt})})
     tmp = Path(tempfile.mkdtemp(prefix="adaptor-latency-"))
     port, op_port = _port(), _port()
     service = service.model_copy(update={
@@ -140,6 +150,10 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     observer = zenoh.open(peer_config(connect=[f"tcp/127.0.0.1:{op_port}"]))
     hops: list[float] = []
     watch = observer.declare_subscriber(f"{prefix}/teleop/left/pose", lambda _s: hops.append(time.perf_counter()))
+    # Other programs' CPU load (a browser, a rosbag): busy processes at normal priority, which
+    # end by themselves after the run in any case.
+    hogs = [subprocess.Popen([sys.executable, "-c", f"import time\ne = time.monotonic() + {seconds + 60}\n"
+                              "while time.monotonic() < e: pass"]) for _ in range(cpu_load)]  # fmt: skip
     node = RobotService(service, robot, devices=devices)
     # "Out" is the moment the driver hands the frame to its bus (python-can ``send``): a listener
     # thread on the channel would add its own wait for the interpreter to the figure.
@@ -172,6 +186,11 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     puts = json.loads(out.strip().splitlines()[-1])
     st = node.loop.statistics()
     events = [e.kind.value for e in node.loop.monitor.events]
+    granted = node.realtime
+    loop_sched = f"{granted.policy} {granted.priority}" if granted.policy == "fifo" else granted.policy
+    for hog in hogs:
+        hog.kill()
+        hog.wait()
     watch.undeclare()
     observer.close()
     node.stop()
@@ -209,7 +228,8 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         "drain_to_bus_ms_p50": float(np.percentile(computes, 50)), "drain_to_bus_ms_p99": float(np.percentile(computes, 99)),
         "poses": len(puts), "received": node.counters.poses, "matched": len(lat),
         "loop_period_p99_ms": st.period_p99_s * 1e3, "loop_compute_p99_ms": st.compute_p99_s * 1e3,
-        "missed_deadlines": st.missed_deadlines, "safety_events": len(events),
+        "missed_deadlines": st.missed_deadlines, "safety_events": len(events), "loop_scheduling": loop_sched,
+        "process_priority": granted.process_priority, "cpu_load_processes": cpu_load,
         "safety_event_kinds": ",".join(sorted(set(events))),
     }  # fmt: skip
 
@@ -221,6 +241,11 @@ def main() -> None:
     parser.add_argument("--stagger", choices=("on", "off"), help="override service.yaml's loop.stagger_input")
     parser.add_argument("--devices", choices=("virtual", "external"), default="virtual",
                         help="virtual: devices in the service process; external: an adaptor sim process")
+    parser.add_argument("--realtime", choices=("off", "loop", "process"),
+                        help="instead of service.yaml's loop.realtime: off (the normal scheduler), loop (the loop's "
+                             "thread SCHED_FIFO 50), process (and every other thread SCHED_RR 40)")
+    parser.add_argument("--cpu-load", type=int, default=0, metavar="N",
+                        help="N busy processes at normal priority during the run (another program's load)")
     parser.add_argument("--switch-interval-ms", type=float, help="sys.setswitchinterval for this run")
     parser.add_argument("--operator", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the child process
     parser.add_argument("--prefix", default="adaptor/piper", help=argparse.SUPPRESS)
@@ -232,9 +257,13 @@ def main() -> None:
         sys.setswitchinterval(args.switch_interval_ms / 1e3)
     if not args.rate_hz > 0:
         parser.error(f"--rate-hz must be > 0, got {args.rate_hz}")
-    r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices, args.rate_hz)
+    r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices, args.rate_hz,
+            args.realtime, args.cpu_load)
     print(f"Teleop latency through adaptor serve: PIPER, virtual CAN, zenoh on 127.0.0.1, {args.rate_hz:g} Hz poses, "
-          f"devices {args.devices}, {args.seconds:g} s ({platform.machine()}, Python {platform.python_version()})")  # fmt: skip
+          f"devices {args.devices}, loop thread {r['loop_scheduling']}, other threads "
+          f"{'rr ' + str(r['process_priority']) if r['process_priority'] else 'other'}, {args.cpu_load} busy processes, "
+          f"{args.seconds:g} s "
+          f"({platform.machine()}, Python {platform.python_version()})")  # fmt: skip
     print(f"{'stage':44s}{'median ms':>10s}{'p99 ms':>10s}")
     print(f"{'zenoh hop (put -> a callback in this process)':44s}{r['zenoh_hop_ms_p50']:10.3f}{r['zenoh_hop_ms_p99']:10.3f}")
     print(f"{'pose put -> first CAN joint frame (0x155)':44s}{r['pose_to_bus_ms_p50']:10.3f}{r['pose_to_bus_ms_p99']:10.3f}")

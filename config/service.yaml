@@ -19,6 +19,12 @@ teleop:
 loop:
   statistics_window: 2000
   stagger_input: false      # true: arms take turns filtering new poses (bounds the worst tick, adds up to a period of latency)
+  realtime:                 # controller/realtime.py; the systemd unit grants LimitRTPRIO=50
+    priority: 50            # SCHED_FIFO priority; null: the normal scheduler
+    required: false         # true: refuse to start when the OS does not grant it (default: warn, status says)
+    lock_memory: false      # mlockall the process (needs LimitMEMLOCK=infinity)
+    cpus: []                # pin the loop's thread, e.g. [3] on a CPU isolated with isolcpus=3
+    process_priority: null  # SCHED_RR for the service's other threads, below the loop (40 on a robot PC: README)
 assist:
   policy: replay            # intent replay (the baseline); a trained run folder (adaptor train --out) replaces it
   queue: local              # tasks.sqlite in the data folder; `zenoh`: the fleet's queue on adaptor/fleet/tasks

@@ -37,6 +37,7 @@ __all__ = [
     "RobotConfig",
     "TeleopConfig",
     "LoopConfig",
+    "RealtimeConfig",
     "DevicesMode",
     "VirtualDevicesConfig",
     "ServiceConfig",
@@ -207,8 +208,45 @@ class TeleopConfig(ConfigModel):
     """Which ``Joy`` axis is the gripper trigger and which buttons are deadman and record."""
 
 
+class RealtimeConfig(ConfigModel):
+    """Real-time scheduling of the control loop's thread (:mod:`controller.realtime`), as
+    ros2_control's controller manager asks for its update thread."""
+
+    priority: int | None = Field(50, ge=1, le=99)
+    """``SCHED_FIFO`` priority of the loop's thread (1-99; ros2_control's default 50, below the
+    kernel's interrupt threads on PREEMPT_RT); null: the normal scheduler."""
+    required: bool = False
+    """Refuse to start when the operating system does not grant all of it (default: a warning,
+    and ``status`` reports what the loop runs with)."""
+    lock_memory: bool = False
+    """``mlockall`` the process, so a page fault never stalls a tick (needs
+    ``LimitMEMLOCK=infinity`` unless root)."""
+    cpus: list[int] = Field(default_factory=list)
+    """CPUs the loop's thread is pinned to (e.g. one isolated with ``isolcpus``); empty: any."""
+    process_priority: int | None = Field(None, ge=1, le=98)
+    """``SCHED_RR`` priority of every other thread of the service (zenoh's, the drivers', the
+    task worker's), below ``priority``; null: the normal scheduler. The loop needs the
+    interpreter lock those threads take: under a CPU load from other programs a loop thread
+    that alone is real-time waits behind a preempted lock holder. Off by default: a real-time
+    process that computes (a policy's inference) takes its CPUs from everything else."""
+
+    @field_validator("cpus")
+    @classmethod
+    def _cpus(cls, v: list[int]) -> list[int]:
+        if any(c < 0 for c in v) or len(set(v)) != len(v):
+            raise ValueError(f"distinct CPU numbers >= 0, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _below_the_loop(self) -> RealtimeConfig:
+        if self.process_priority is not None and (self.priority is None or self.process_priority >= self.priority):
+            raise ValueError(f"process_priority ({self.process_priority}) below the loop's priority ({self.priority}): "
+                             "the loop must preempt the service's other threads")  # fmt: skip
+        return self
+
+
 class LoopConfig(ConfigModel):
-    """Control-loop bookkeeping."""
+    """Control-loop bookkeeping and scheduling."""
 
     statistics_window: int = Field(2000, ge=10, le=1_000_000)
     """Ticks kept for period and compute-time percentiles."""
@@ -216,6 +254,8 @@ class LoopConfig(ConfigModel):
     """Arms take turns filtering new operator poses (one arm per tick; a pose waits at most
     one tick per extra arm). Bounds the worst tick (both hands' poses arrive together) at the
     cost of up to a period of teleop latency, so it is off by default."""
+    realtime: RealtimeConfig = RealtimeConfig()
+    """Real-time scheduling of the loop's thread."""
 
 
 DevicesMode = Literal["virtual", "external", "hardware", "direct"]

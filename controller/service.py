@@ -49,6 +49,7 @@ from policies.intent_replay import IntentReplay
 from policies.policy import Policy
 from policies.server import RemotePolicy
 
+from . import realtime
 from .chunk_executor import layout_for
 from .config import LoadedRobot, ServiceConfig
 from .fleet import RemoteTaskQueue
@@ -137,6 +138,12 @@ class RobotService:
         self.name = service.name or robot.config.robot
         self.base_dir = Path(service_path).parent if service_path is not None else Path.cwd()
         self._service_file = str(service_path) if service_path is not None else "service.yaml"
+        # Before any arm is touched: a required real-time grant the OS refuses is a start error.
+        realtime.check(service.loop.realtime, self._service_file)
+        # The other threads' priority is inherited: set before the drivers' and zenoh's start.
+        self._process_rt_problems = realtime.apply_process(service.loop.realtime)
+        self.realtime = realtime.RealtimeReport()
+        """What the loop's thread was granted (:func:`controller.realtime.apply`, at its start)."""
         self.prefix = f"adaptor/{self.name}"
         self.runtime: RobotRuntime = build_runtime(service, robot, devices=devices)  # type: ignore[arg-type]
         self.loop: ControlLoop = self.runtime.loop
@@ -287,6 +294,7 @@ class RobotService:
 
     def _run_loop(self) -> None:
         try:
+            self.realtime = realtime.apply(self.config.loop.realtime, self._process_rt_problems)  # this thread only
             self.loop.run(stop=self._stop)
         except BaseException as err:  # noqa: BLE001 - reported in status and by stop()
             self.loop_error = err
@@ -363,7 +371,8 @@ class RobotService:
                        "resettable": safety.resettable},
             "loop": {"rate_hz": st.rate_hz, "window_rate_hz": st.window_rate_hz, "period_p99_ms": st.period_p99_s * 1e3, "compute_p99_ms": st.compute_p99_s * 1e3,
                      "missed_deadlines": st.missed_deadlines, "overruns": st.overruns, "ticks": st.ticks,
-                     "error": None if self.loop_error is None else str(self.loop_error)},
+                     "error": None if self.loop_error is None else str(self.loop_error),
+                     "realtime": self.realtime.as_dict()},
             "recording": {"active": self.recorder.recording, "samples": self.recorder.n_samples,
                           "state": self.recorder.state.value},
             "counters": dict(self.counters.__dict__),

@@ -140,6 +140,20 @@ def test_service_file_errors_name_the_right_file(config_dir, tmp_path):
     assert info.value.key == "name" and str(service) in str(info.value)
 
 
+@pytest.mark.parametrize(("realtime", "key", "phrase"), [
+    ("priority: 120", "loop.realtime.priority", "must be at most 99, got 120"),
+    ("process_priority: 50", "loop.realtime", r"process_priority \(50\) below the loop's priority \(50\)"),
+    ("priority: null\n    process_priority: 10", "loop.realtime", r"below the loop's priority \(None\)"),
+    ("cpus: [1, 1]", "loop.realtime.cpus", r"distinct CPU numbers >= 0, got \[1, 1\]"),
+])  # fmt: skip
+def test_broken_realtime_settings_name_the_key(config_dir, tmp_path, realtime, key, phrase):
+    good = _write(tmp_path, "piper.yaml", (config_dir / "robots" / "piper.yaml").read_text())
+    service = _write(tmp_path, "service.yaml", f"robot_config: {good.name}\nloop:\n  realtime:\n    {realtime}\n")
+    with pytest.raises(ConfigError, match=phrase) as info:
+        load_service_config(service)
+    assert info.value.key == key and str(service) in str(info.value)
+
+
 def test_cli_check_config_reports_errors(config_dir, tmp_path, capsys):
     from controller.cli import main
 

@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -65,6 +66,33 @@ def served(robots, service, tmp_path):
     yield node, operator
     operator.close()
     node.stop()
+
+
+def test_only_the_control_loop_thread_runs_real_time(served, fifo_granted):
+    """service.yaml's loop.realtime (SCHED_FIFO 50): the loop's thread gets it and no other
+    thread of the process does (zenoh's, the drivers' receive threads, the virtual devices');
+    status says what it got. Without the grant the loop runs normally and status says why
+    (the refused case in detail: tests/test_realtime.py)."""
+    node, _ = served
+    loop = next(t for t in threading.enumerate() if t.name == f"adaptor-loop-{node.name}")
+    assert loop.native_id is not None
+    deadline = time.monotonic() + 5.0
+    while node.loop.ticks == 0 and time.monotonic() < deadline:  # the thread sets itself, then ticks
+        time.sleep(0.01)
+    reported = node.status()["loop"]["realtime"]
+    if fifo_granted:
+        assert os.sched_getscheduler(loop.native_id) == os.SCHED_FIFO
+        assert os.sched_getparam(loop.native_id).sched_priority == 50
+        assert reported == {"policy": "fifo", "priority": 50, "process_priority": 0, "cpus": [],
+                            "memory_locked": False, "problems": []}
+        loops = {t.native_id for t in threading.enumerate() if t.name.startswith("adaptor-loop-")}
+        others = [int(tid) for tid in os.listdir("/proc/self/task") if int(tid) not in loops]
+        assert len(others) > 5  # zenoh's runtime, the rx threads, the devices, this one
+        assert [tid for tid in others if os.sched_getscheduler(tid) != os.SCHED_OTHER] == []
+    else:
+        assert os.sched_getscheduler(loop.native_id) == os.SCHED_OTHER
+        assert reported["policy"] == "other" and "LimitRTPRIO=50" in reported["problems"][0]
+    assert node.loop.ticks > 0 and node.loop_error is None
 
 
 def test_a_start_that_fails_lets_go_of_what_it_started(robots, service, tmp_path):

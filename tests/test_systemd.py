@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 import controller.systemd as systemd_module
+from controller.config import load_service_config
 from controller.systemd import (
     LoopHealthWatchdog,
     Notifier,
@@ -27,7 +28,8 @@ from controller.systemd import (
 )
 from drivers.errors import AdaptorError
 
-UNIT = Path(__file__).resolve().parents[1] / "config" / "systemd" / "adaptor@.service"
+ROOT = Path(__file__).resolve().parents[1]
+UNIT = ROOT / "config" / "systemd" / "adaptor@.service"
 
 
 # ------------------------------------------------------------------------------- helpers
@@ -336,10 +338,16 @@ class TestUnitFile:
         assert "AF_CAN" in service["RestrictAddressFamilies"].split()
         assert "AF_UNIX" in service["RestrictAddressFamilies"].split()
 
-    def test_realtime_settings_are_documented(self):
+    def test_grants_the_loops_realtime_priority_and_no_more(self, unit):
+        """The unit lets the service user have the SCHED_FIFO priority the shipped service file's
+        loop asks for, and does not make the whole process real-time (zenoh's threads too)."""
+        service_cfg, _ = load_service_config(ROOT / "config" / "service.yaml")
+        asked = service_cfg.loop.realtime.priority
+        assert asked is not None
+        assert int(unit["Service"]["LimitRTPRIO"]) >= asked
+        assert "CPUSchedulingPolicy" not in unit["Service"] and "CPUSchedulingPriority" not in unit["Service"]
         text = UNIT.read_text()
-        for key in ("#CPUSchedulingPolicy=", "#LimitRTPRIO=", "#LimitMEMLOCK="):
-            assert key in text
+        assert "#LimitMEMLOCK=infinity" in text  # documented for loop.realtime.lock_memory
         assert text.startswith("#")  # the install notes come first
 
 
