@@ -20,7 +20,7 @@ loop:
   statistics_window: 2000
   stagger_input: false      # true: arms take turns filtering new poses (bounds the worst tick, adds up to a period of latency)
   realtime:                 # controller/realtime.py; the systemd unit grants LimitRTPRIO=50
-    priority: 50            # SCHED_FIFO priority; null: the normal scheduler
+    priority: 50            # SCHED_FIFO priority of the loop and its feedback threads; null: the normal scheduler
     required: false         # true: refuse to start when the OS does not grant it (default: warn, status says)
     lock_memory: false      # mlockall the process (needs LimitMEMLOCK=infinity)
     cpus: []                # pin the loop's thread, e.g. [3] on a CPU isolated with isolcpus=3

@@ -214,7 +214,9 @@ class RealtimeConfig(ConfigModel):
 
     priority: int | None = Field(50, ge=1, le=99)
     """``SCHED_FIFO`` priority of the loop's thread (1-99; ros2_control's default 50, below the
-    kernel's interrupt threads on PREEMPT_RT); null: the normal scheduler."""
+    kernel's interrupt threads on PREEMPT_RT), and of the threads that carry the arms' feedback
+    to it (the drivers' receive threads, an in-process simulation's:
+    :func:`controller.realtime.feedback_threads`); null: the normal scheduler."""
     required: bool = False
     """Refuse to start when the operating system does not grant all of it (default: a warning,
     and ``status`` reports what the loop runs with)."""

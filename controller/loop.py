@@ -30,7 +30,7 @@ from safety import ImplausibleFeedback, SafetyEvent, SafetyEventKind, SafetyMoni
 
 from .teleop import TeleopChannel, TeleopState
 
-__all__ = ["Clock", "CommandSource", "MonotonicClock", "SteppedClock", "LoopStatistics", "ControlLoop"]
+__all__ = ["LATE_SLEEP_FRACTION", "Clock", "CommandSource", "MonotonicClock", "SteppedClock", "LoopStatistics", "ControlLoop"]
 
 _log = logging.getLogger(__name__)
 
@@ -46,20 +46,38 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """Wall-clock time from ``time.perf_counter``; sleeps, then spins for the last ``spin_s``."""
+    """Wall-clock time from ``time.perf_counter``; sleeps, then spins for the last ``spin_s``.
 
-    def __init__(self, spin_s: float = 0.0002) -> None:
+    ``late_sleep_s``: how long to sleep when the deadline has already passed (a tick overran),
+    instead of returning at once. A ``SCHED_FIFO`` loop that keeps overrunning would otherwise
+    never give its CPU back: nothing of normal priority runs on that core, and the kernel's
+    real-time throttling, which would leave it 5 %, is off on many real-time PCs
+    (``kernel.sched_rt_runtime_us = -1``) and on this project's test host. The service sets it
+    for a real-time loop (:data:`LATE_SLEEP_FRACTION` of the period).
+    """
+
+    def __init__(self, spin_s: float = 0.0002, late_sleep_s: float = 0.0) -> None:
         self.spin_s = spin_s
+        self.late_sleep_s = late_sleep_s
 
     def now(self) -> float:
         return time.perf_counter()
 
     def sleep_until(self, t_s: float) -> None:
         remaining = t_s - time.perf_counter()
+        if remaining <= 0.0:
+            if self.late_sleep_s > 0.0:
+                time.sleep(self.late_sleep_s)
+            return
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
         while time.perf_counter() < t_s:
             pass
+
+
+LATE_SLEEP_FRACTION = 0.1
+"""The part of its period a real-time loop sleeps after a tick that overran (at 200 Hz, 0.5 ms):
+what the rest of its CPU keeps while the loop cannot keep its rate."""
 
 
 class CommandSource(Protocol):

@@ -5,10 +5,11 @@ zenoh threads, the driver receive threads, a browser, a rosbag. Under load it is
 middle of a tick, and the tick's commands go out late. ros2_control's controller manager asks for
 ``SCHED_FIFO`` for its update thread (``thread_priority``, default 50), optionally pins it
 (``cpu_affinity``) and locks the process's memory (``lock_memory``); this module does the same for
-the thread that runs :meth:`ControlLoop.run`, and by default only for that thread. Python adds
-one thing ros2_control does not have to think about: the loop needs the interpreter lock, which
-the service's other threads (the drivers' receive threads, zenoh's callbacks) take for moments at
-a time. When another program loads the CPUs, such a thread can be preempted while it holds the
+the thread that runs :meth:`ControlLoop.run`, and for the threads that feed it the arms' state
+(:func:`feedback_threads`), which ros2_control would read in its update thread itself. Python
+adds one thing ros2_control does not have to think about: the loop needs the interpreter lock,
+which the service's other threads (zenoh's callbacks, the task worker) take for moments at a
+time. When another program loads the CPUs, such a thread can be preempted while it holds the
 lock, and the real-time loop then waits behind it. ``process_priority`` puts every other thread
 of the service on ``SCHED_RR`` below the loop for that case (off by default: a real-time process
 that computes takes its CPUs from everything else).
@@ -28,13 +29,15 @@ import logging
 import os
 import resource
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from drivers import ConfigError
 
 from .config import RealtimeConfig
 
-__all__ = ["RealtimeReport", "apply", "apply_process", "check"]
+__all__ = ["RealtimeReport", "apply", "apply_process", "check", "feedback_threads"]
 
 _log = logging.getLogger(__name__)
 
@@ -56,13 +59,20 @@ class RealtimeReport:
     cpus: list[int] = field(default_factory=list)
     """The loop thread's CPUs (empty: not pinned)."""
     memory_locked: bool = False
+    drivers_priority: int = 0
+    """``SCHED_FIFO`` priority of the drivers' receive threads (:func:`feedback_threads`; 0: the
+    normal scheduler)."""
+    simulation_priority: int = 0
+    """``SCHED_FIFO`` priority of the in-process simulation's threads, the virtual devices' and
+    the physics' (:func:`feedback_threads`; 0: the normal scheduler, or no simulation)."""
     problems: list[str] = field(default_factory=list)
     """Each part of the request the operating system refused, with the reason and the fix."""
 
     def as_dict(self) -> dict[str, object]:
         return {"policy": self.policy, "priority": self.priority, "process_priority": self.process_priority,
-                "cpus": list(self.cpus),
-                "memory_locked": self.memory_locked, "problems": list(self.problems)}  # fmt: skip
+                "cpus": list(self.cpus), "memory_locked": self.memory_locked,
+                "drivers_priority": self.drivers_priority, "simulation_priority": self.simulation_priority,
+                "problems": list(self.problems)}  # fmt: skip
 
 
 def check(cfg: RealtimeConfig, file: str) -> list[str]:
@@ -160,6 +170,41 @@ def apply(cfg: RealtimeConfig, process_problems: list[str] | None = None) -> Rea
         _log.info("control loop thread %r: SCHED_FIFO priority %d%s", threading.current_thread().name,
                   report.priority, f", CPUs {report.cpus}" if report.cpus else "")  # fmt: skip
     return report
+
+
+@contextmanager
+def feedback_threads(cfg: RealtimeConfig) -> Iterator[int]:
+    """Threads started inside the block run ``SCHED_FIFO`` at the loop's priority: the threads
+    that carry the arms' feedback to the loop. The service connects its drivers in such a block
+    (their receive threads), and starts the in-process simulation that plays the arms in one
+    (the virtual devices, the physics).
+
+    ros2_control reads its hardware in the real-time thread itself; here each driver decodes
+    its bus in a thread of its own, and the loop judges the arm by what that thread stored. A
+    real-time loop whose receive threads run at normal priority takes their CPU when the PC is
+    overloaded: the feedback goes stale and the safety monitor stops the arms (two services on
+    a 2-core host did, in 2 of 5 runs of tests/test_fleet.py). The simulation stands for arms
+    that compute on their own processors and are never starved by the PC. The threads mostly
+    wait on their bus; each frame's work is short. Linux threads inherit the scheduling of the
+    thread that starts them (a device's per-connection threads, a driver's reconnect), so the
+    calling thread is raised for the block and put back after it.
+
+    Yields:
+        the priority granted (0: none was asked for, or the operating system refused it).
+    """
+    if cfg.priority is None:
+        yield 0
+        return
+    saved = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.priority))
+    except OSError:  # refused: check() and apply() report it for the loop's thread
+        yield 0
+        return
+    try:
+        yield cfg.priority
+    finally:
+        os.sched_setscheduler(0, *saved)  # lowering one's own priority is always allowed
 
 
 def _refused(policy: int, priority: int, err: OSError, grant: int | None = None) -> str:

@@ -23,6 +23,7 @@ from sim.mujoco_sim import MujocoSim
 from .config import DevicesMode, LoadedRobot, ServiceConfig, safety_log_dir
 from .ik import DifferentialIK
 from .loop import Clock, ControlLoop, MonotonicClock, SteppedClock
+from .realtime import feedback_threads
 from .registry import DRIVERS, driver_class
 from .teleop import TeleopChannel
 
@@ -42,6 +43,8 @@ class RobotRuntime:
     loop: ControlLoop
     devices: DevicesMode = "direct"
     virtual: VirtualRobot | None = None
+    simulation_priority: int = 0
+    """``SCHED_FIFO`` priority the simulation's threads got (:func:`controller.realtime.feedback_threads`)."""
 
     def close(self) -> None:
         self.loop.release()
@@ -62,11 +65,13 @@ def _with_endpoint(config: ConfigModel | None, endpoint: dict[str, Any]) -> Conf
 
 def open_arms(
     service: ServiceConfig, robot: LoadedRobot, devices: DevicesMode
-) -> tuple[dict[str, Arm], MujocoSim | None, VirtualRobot | None]:
-    """The robot's arms for ``devices`` (not connected yet), with the physics behind them, if any.
+) -> tuple[dict[str, Arm], MujocoSim | None, VirtualRobot | None, int]:
+    """The robot's arms for ``devices`` (not connected yet), with the physics behind them, if
+    any, and the real-time priority the virtual devices' threads got (0: none).
 
     ``direct`` (and any arm whose driver is ``mujoco``) uses in-process MuJoCo arms whose
-    physics the caller steps or starts; ``virtual`` starts the virtual devices on wall time.
+    physics the caller steps or starts; ``virtual`` starts the virtual devices on wall time, at
+    the loop's real-time priority (:func:`controller.realtime.feedback_threads`).
     """
     cfg = robot.config
     drivers = {name: arm.driver for name, arm in cfg.arms.items()}
@@ -79,13 +84,15 @@ def open_arms(
         arms: dict[str, Arm] = {
             name: MujocoArm(spec, sim, robot.description.arms[name]) for name, spec in robot.arm_specs.items()
         }
-        return arms, sim, None
+        return arms, sim, None, 0
     if any(d == "mujoco" for d in drivers.values()):
         raise ValueError(f"{robot.path}: mixing the mujoco driver with protocol drivers needs devices: direct")
     virtual: VirtualRobot | None = None
+    priority = 0
     endpoints: dict[str, dict[str, Any]] = {name: {} for name in drivers}
     if devices == "virtual":
-        virtual = start_virtual_robot(robot, task=task, seed=service.virtual.seed)
+        with feedback_threads(service.loop.realtime) as priority:
+            virtual = start_virtual_robot(robot, task=task, seed=service.virtual.seed)
         endpoints = virtual.endpoints
     elif devices == "external":
         endpoints = {
@@ -104,7 +111,7 @@ def open_arms(
         if virtual is not None:
             virtual.stop()
         raise
-    return arms, (virtual.sim if virtual is not None else None), virtual
+    return arms, (virtual.sim if virtual is not None else None), virtual, priority
 
 
 def build_runtime(
@@ -128,7 +135,7 @@ def build_runtime(
     mode: DevicesMode = devices or (service.devices if realtime else "direct")
     if not realtime and mode != "direct":
         raise ValueError(f"lock-step (realtime=False) drives the in-process arms only; got devices {mode!r}")
-    arms, sim, virtual = open_arms(service, robot, mode)
+    arms, sim, virtual, sim_priority = open_arms(service, robot, mode)
     channels = {
         name: TeleopChannel(
             spec,
@@ -149,9 +156,10 @@ def build_runtime(
     else:
         clock = MonotonicClock()
         if sim is not None and virtual is None:
-            sim.start_realtime()
+            with feedback_threads(service.loop.realtime) as sim_priority:
+                sim.start_realtime()
     loop = ControlLoop(arms, channels, monitor, cfg.control_rate_hz, clock, service.loop.statistics_window,
                        stagger_input=service.loop.stagger_input)
     return RobotRuntime(robot=robot, sim=sim, arms=arms, channels=channels, monitor=monitor, loop=loop,
                         devices="direct" if all(isinstance(a, MujocoArm) for a in arms.values()) else mode,
-                        virtual=virtual)
+                        virtual=virtual, simulation_priority=sim_priority)

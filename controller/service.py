@@ -54,7 +54,7 @@ from .chunk_executor import layout_for
 from .config import LoadedRobot, ServiceConfig
 from .fleet import RemoteTaskQueue
 from .intent_store import IntentStore
-from .loop import ControlLoop
+from .loop import LATE_SLEEP_FRACTION, ControlLoop, MonotonicClock
 from .recorder import IntentRecorder, RecordingTap
 from .robot import RobotRuntime, build_runtime
 from .ros_msgs import (
@@ -143,6 +143,7 @@ class RobotService:
         # The other threads' priority is inherited: set before the drivers' and zenoh's start.
         self._process_rt_problems = realtime.apply_process(service.loop.realtime)
         self.realtime = realtime.RealtimeReport()
+        self._drivers_priority = 0  # the drivers' receive threads' (realtime.feedback_threads, at start)
         """What the loop's thread was granted (:func:`controller.realtime.apply`, at its start)."""
         self.prefix = f"adaptor/{self.name}"
         self.runtime: RobotRuntime = build_runtime(service, robot, devices=devices)  # type: ignore[arg-type]
@@ -228,7 +229,8 @@ class RobotService:
         decode_pose_stamped(encode_pose_stamped(Pose(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 0.0)))
         decode_joy(encode_joy(JoyInput(0.0, (0.0,), (0,))))
         self.loop.on_tick = self._on_tick
-        self.loop.start()
+        with realtime.feedback_threads(self.config.loop.realtime) as self._drivers_priority:
+            self.loop.start()  # connects the drivers: their receive threads carry the feedback
         loop_thread = threading.Thread(target=self._run_loop, name=f"adaptor-loop-{self.name}", daemon=True)
         loop_thread.start()
         self._threads.append(loop_thread)
@@ -294,7 +296,12 @@ class RobotService:
 
     def _run_loop(self) -> None:
         try:
-            self.realtime = realtime.apply(self.config.loop.realtime, self._process_rt_problems)  # this thread only
+            report = realtime.apply(self.config.loop.realtime, self._process_rt_problems)  # this thread only
+            report.simulation_priority = self.runtime.simulation_priority
+            report.drivers_priority = self._drivers_priority
+            if report.policy == "fifo" and isinstance(self.loop.clock, MonotonicClock):
+                self.loop.clock.late_sleep_s = LATE_SLEEP_FRACTION * self.loop.period_s  # overran: yield
+            self.realtime = report
             self.loop.run(stop=self._stop)
         except BaseException as err:  # noqa: BLE001 - reported in status and by stop()
             self.loop_error = err

@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -63,17 +64,55 @@ def test_refused_without_required_the_loop_runs_normally_and_says_why():
             out["policy"] = os.sched_getscheduler(0)
         t = threading.Thread(target=loop_thread, name="adaptor-loop-test")
         t.start(); t.join()
-        print(json.dumps({"problems": problems, "report": out["report"], "policy": out["policy"]}))
+        with realtime.feedback_threads(cfg) as sim_priority:  # refused too: the devices start normally
+            out["sim_policy"] = os.sched_getscheduler(0)
+        print(json.dumps({"problems": problems, "report": out["report"], "policy": out["policy"],
+                          "sim": [sim_priority, out["sim_policy"]]}))
     """)
     out = _unprivileged("-c", code)
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(got["problems"]) == 1 and "LimitRTPRIO=50" in got["problems"][0]
     assert got["policy"] == 0  # SCHED_OTHER: the thread runs on, at normal priority
+    assert got["sim"] == [0, 0]
     report = got["report"]
     assert report["policy"] == "other" and report["priority"] == 0
     assert "SCHED_FIFO priority 50 refused" in report["problems"][0] and "LimitRTPRIO=50" in report["problems"][0]
     assert "'adaptor-loop-test'" in out.stderr and "the loop runs without it" in out.stderr  # the warning
+
+
+def test_threads_started_for_the_feedback_inherit_the_loops_priority(fifo_granted):
+    """What ``feedback_threads`` relies on: a thread started in the block, and a thread that
+    one starts after the block ended (a device's per-connection thread), run at the loop's
+    priority; the calling thread is put back."""
+    from controller import realtime
+    from controller.config import RealtimeConfig
+
+    def sched() -> tuple[int, int]:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+    seen: dict[str, tuple[int, int]] = {}
+    block_over = threading.Event()
+
+    def device() -> None:
+        seen["device"] = sched()
+        block_over.wait(10.0)
+        t = threading.Thread(target=lambda: seen.__setitem__("connection", sched()))
+        t.start()
+        t.join()
+
+    before = sched()
+    with realtime.feedback_threads(RealtimeConfig(priority=50)) as granted:
+        started = threading.Thread(target=device)
+        started.start()
+    assert sched() == before
+    block_over.set()
+    started.join(10.0)
+    expected = (os.SCHED_FIFO, 50) if fifo_granted else before
+    assert granted == (50 if fifo_granted else 0)
+    assert seen == {"device": expected, "connection": expected}
+    with realtime.feedback_threads(RealtimeConfig(priority=None)) as granted:
+        assert granted == 0 and sched() == before
 
 
 def test_required_and_refused_is_a_start_error_before_any_arm_is_touched(tmp_path):
@@ -118,8 +157,8 @@ def _policies(pid: int) -> dict[int, tuple[int, int]]:
 
 def test_process_priority_puts_every_other_thread_of_the_service_below_the_loop(tmp_path, fifo_granted):
     """``process_priority: 40``: in a running ``adaptor serve`` the loop's thread is SCHED_FIFO 50
-    and every other thread (zenoh's runtime, the drivers' receive threads, the virtual devices,
-    the status publisher) SCHED_RR 40, so none of them waits behind another program's load while
+    (and the threads that carry the arms' feedback with it, tests/test_service.py), every other
+    thread (zenoh's runtime, the task worker, the status publisher) SCHED_RR 40, so none of them waits behind another program's load while
     holding the interpreter lock the loop needs."""
     port = socket.socket()
     port.bind(("127.0.0.1", 0))
@@ -153,9 +192,32 @@ def test_process_priority_puts_every_other_thread_of_the_service_below_the_loop(
     assert proc.returncode == 0, out
     assert len(policies) > 5, policies
     if fifo_granted:
-        assert sorted(policies.values()).count((os.SCHED_FIFO, 50)) == 1, policies  # the loop's thread alone
+        # the loop's thread, the drivers' two receive threads and the simulation's five (each
+        # virtual PIPER's rx and tx, the physics)
+        assert sorted(policies.values()).count((os.SCHED_FIFO, 50)) == 8, policies
         others = [p for p in policies.values() if p != (os.SCHED_FIFO, 50)]
         assert set(others) == {(os.SCHED_RR, 40)}, policies
     else:
         assert set(policies.values()) == {(os.SCHED_OTHER, 0)}, policies
         assert "SCHED_RR priority 40 refused" in out and "SCHED_FIFO priority 50 refused" in out, out
+
+
+def _voluntary_switches() -> int:
+    """How often this thread has blocked in the kernel (slept, waited) so far."""
+    with open("/proc/thread-self/status", encoding="ascii") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches"))
+
+
+def test_a_late_real_time_loop_still_gives_its_cpu_away():
+    """A tick that overran leaves the next deadline in the past. With ``late_sleep_s`` (the
+    service sets it for a SCHED_FIFO loop) the clock still sleeps in the kernel each time, so a
+    loop that keeps overrunning leaves its core to the rest of the PC; without it, it never
+    blocks."""
+    from controller.loop import MonotonicClock
+
+    for clock, blocked in ((MonotonicClock(late_sleep_s=0.0005), True), (MonotonicClock(), False)):
+        before = _voluntary_switches()
+        for _ in range(20):
+            clock.sleep_until(clock.now() - 0.001)
+        switches = _voluntary_switches() - before
+        assert (switches >= 20) if blocked else (switches < 20), (clock.late_sleep_s, switches)

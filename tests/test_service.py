@@ -68,11 +68,13 @@ def served(robots, service, tmp_path):
     node.stop()
 
 
-def test_only_the_control_loop_thread_runs_real_time(served, fifo_granted):
-    """service.yaml's loop.realtime (SCHED_FIFO 50): the loop's thread gets it and no other
-    thread of the process does (zenoh's, the drivers' receive threads, the virtual devices');
-    status says what it got. Without the grant the loop runs normally and status says why
-    (the refused case in detail: tests/test_realtime.py)."""
+def test_the_loop_and_the_threads_feeding_it_run_real_time(served, fifo_granted):
+    """service.yaml's loop.realtime (SCHED_FIFO 50): the loop's thread gets it, and so do the
+    threads that carry the arms' feedback to it (the drivers' receive threads, and the
+    simulation that plays the arms: the virtual devices and the physics); no other thread of
+    the process does (zenoh's, the task worker, the publishers); status says what it got.
+    Without the grant they all run normally and status says why (the refused case in detail:
+    tests/test_realtime.py)."""
     node, _ = served
     loop = next(t for t in threading.enumerate() if t.name == f"adaptor-loop-{node.name}")
     assert loop.native_id is not None
@@ -80,18 +82,30 @@ def test_only_the_control_loop_thread_runs_real_time(served, fifo_granted):
     while node.loop.ticks == 0 and time.monotonic() < deadline:  # the thread sets itself, then ticks
         time.sleep(0.01)
     reported = node.status()["loop"]["realtime"]
+    feeding = sorted((t.name, t.native_id) for t in threading.enumerate()
+                     if t.name.startswith(("piper-rx-", "virtual-piper-", "mujoco-physics")))  # fmt: skip
+    # each driver's receive thread, each virtual PIPER's rx and tx, the physics
+    assert [n for n, _ in feeding] == ["mujoco-physics", "piper-rx-left", "piper-rx-right", "virtual-piper-rx",
+                                       "virtual-piper-rx", "virtual-piper-tx", "virtual-piper-tx"], feeding  # fmt: skip
+    tids = {tid for _, tid in feeding if tid is not None}
     if fifo_granted:
         assert os.sched_getscheduler(loop.native_id) == os.SCHED_FIFO
         assert os.sched_getparam(loop.native_id).sched_priority == 50
-        assert reported == {"policy": "fifo", "priority": 50, "process_priority": 0, "cpus": [],
-                            "memory_locked": False, "problems": []}
+        assert reported == {"policy": "fifo", "priority": 50, "process_priority": 0, "cpus": [], "memory_locked": False,
+                            "drivers_priority": 50, "simulation_priority": 50, "problems": []}  # fmt: skip
+        assert {tid: (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority) for tid in tids} \
+            == {tid: (os.SCHED_FIFO, 50) for tid in tids}  # fmt: skip
         loops = {t.native_id for t in threading.enumerate() if t.name.startswith("adaptor-loop-")}
-        others = [int(tid) for tid in os.listdir("/proc/self/task") if int(tid) not in loops]
-        assert len(others) > 5  # zenoh's runtime, the rx threads, the devices, this one
+        others = [int(tid) for tid in os.listdir("/proc/self/task") if int(tid) not in loops | tids]
+        assert len(others) > 5  # zenoh's runtime, the task worker, the publishers, this one
         assert [tid for tid in others if os.sched_getscheduler(tid) != os.SCHED_OTHER] == []
+        assert node.loop.clock.late_sleep_s == pytest.approx(0.1 * node.loop.period_s)  # an overrun yields
     else:
         assert os.sched_getscheduler(loop.native_id) == os.SCHED_OTHER
+        assert node.loop.clock.late_sleep_s == 0.0
         assert reported["policy"] == "other" and "LimitRTPRIO=50" in reported["problems"][0]
+        assert reported["drivers_priority"] == reported["simulation_priority"] == 0
+        assert all(os.sched_getscheduler(tid) == os.SCHED_OTHER for tid in tids)
     assert node.loop.ticks > 0 and node.loop_error is None
 
 

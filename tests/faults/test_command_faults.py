@@ -82,7 +82,15 @@ def test_a_pose_teleport_is_rejected_and_the_arm_does_not_jump(make_rig):
     rig = make_rig()
     p, quat = rig.home_tcp("left")
     jump = np.array([0.0, -0.5, 0.0])
-    rig.engage({"left": lambda t: (p + jump, quat) if 0.5 <= t < 0.52 else (p, quat)})
+    teleported = []
+
+    def hand(t: float):  # noqa: ANN202 - one sample 50 cm away, the first sent from t = 0.5 s
+        if t >= 0.5 and not teleported:  # (a time window can fall between two 72 Hz samples)
+            teleported.append(t)
+            return p + jump, quat
+        return p, quat
+
+    rig.engage({"left": hand})
     rig.wait(1.2)
     assert rig.runtime.channels["left"].filter.counters.rejected_jump >= 1
     travel = max(np.linalg.norm(rig.tcp("left", s.q_rad["left"]) - p) for s in rig.samples)
