@@ -214,9 +214,9 @@ class RealtimeConfig(ConfigModel):
 
     priority: int | None = Field(50, ge=1, le=99)
     """``SCHED_FIFO`` priority of the loop's thread (1-99; ros2_control's default 50, below the
-    kernel's interrupt threads on PREEMPT_RT), and of the threads that carry the arms' feedback
-    to it (the drivers' receive threads, an in-process simulation's:
-    :func:`controller.realtime.feedback_threads`); null: the normal scheduler."""
+    kernel's interrupt threads on PREEMPT_RT); the threads that carry the arms' feedback to it
+    (the drivers' receive threads, an in-process simulation's:
+    :func:`controller.realtime.feedback_threads`) run one below it; null: the normal scheduler."""
     required: bool = False
     """Refuse to start when the operating system does not grant all of it (default: a warning,
     and ``status`` reports what the loop runs with)."""
@@ -226,10 +226,10 @@ class RealtimeConfig(ConfigModel):
     cpus: list[int] = Field(default_factory=list)
     """CPUs the loop's thread is pinned to (e.g. one isolated with ``isolcpus``); empty: any."""
     process_priority: int | None = Field(None, ge=1, le=98)
-    """``SCHED_RR`` priority of every other thread of the service (zenoh's, the drivers', the
-    task worker's), below ``priority``; null: the normal scheduler. The loop needs the
-    interpreter lock those threads take: under a CPU load from other programs a loop thread
-    that alone is real-time waits behind a preempted lock holder. Off by default: a real-time
+    """``SCHED_RR`` priority of every other thread of the service (zenoh's, the task worker's,
+    the publishers'), below ``priority - 1`` (the feedback threads'); null: the normal
+    scheduler. The loop needs the interpreter lock those threads take: under a CPU load from
+    other programs a real-time loop waits behind a preempted lock holder. Off by default: a real-time
     process that computes (a policy's inference) takes its CPUs from everything else."""
 
     @field_validator("cpus")
@@ -241,9 +241,10 @@ class RealtimeConfig(ConfigModel):
 
     @model_validator(mode="after")
     def _below_the_loop(self) -> RealtimeConfig:
-        if self.process_priority is not None and (self.priority is None or self.process_priority >= self.priority):
-            raise ValueError(f"process_priority ({self.process_priority}) below the loop's priority ({self.priority}): "
-                             "the loop must preempt the service's other threads")  # fmt: skip
+        if self.process_priority is not None and (self.priority is None or self.process_priority >= self.priority - 1):
+            raise ValueError(f"process_priority ({self.process_priority}) below the loop's priority ({self.priority}) "
+                             "and its feedback threads' (one below it): the loop and its feedback must preempt "
+                             "the service's other threads")  # fmt: skip
         return self
 
 

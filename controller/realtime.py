@@ -37,7 +37,7 @@ from drivers import ConfigError
 
 from .config import RealtimeConfig
 
-__all__ = ["RealtimeReport", "apply", "apply_process", "check", "feedback_threads"]
+__all__ = ["RealtimeReport", "apply", "apply_process", "check", "feedback_priority", "feedback_threads"]
 
 _log = logging.getLogger(__name__)
 
@@ -174,8 +174,8 @@ def apply(cfg: RealtimeConfig, process_problems: list[str] | None = None) -> Rea
 
 @contextmanager
 def feedback_threads(cfg: RealtimeConfig) -> Iterator[int]:
-    """Threads started inside the block run ``SCHED_FIFO`` at the loop's priority: the threads
-    that carry the arms' feedback to the loop. The service connects its drivers in such a block
+    """Threads started inside the block run ``SCHED_FIFO`` one below the loop's priority
+    (:func:`feedback_priority`): the threads that carry the arms' feedback to the loop. The service connects its drivers in such a block
     (their receive threads), and starts the in-process simulation that plays the arms in one
     (the virtual devices, the physics).
 
@@ -195,16 +195,23 @@ def feedback_threads(cfg: RealtimeConfig) -> Iterator[int]:
     if cfg.priority is None:
         yield 0
         return
+    priority = feedback_priority(cfg.priority)
     saved = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError:  # refused: check() and apply() report it for the loop's thread
         yield 0
         return
     try:
-        yield cfg.priority
+        yield priority
     finally:
         os.sched_setscheduler(0, *saved)  # lowering one's own priority is always allowed
+
+
+def feedback_priority(loop_priority: int) -> int:
+    """The feedback threads' priority: one below the loop's (never below 1), so the loop's
+    thread preempts them when its tick is due, and they preempt everything else."""
+    return max(1, loop_priority - 1)
 
 
 def _refused(policy: int, priority: int, err: OSError, grant: int | None = None) -> str:

@@ -143,6 +143,7 @@ def test_service_file_errors_name_the_right_file(config_dir, tmp_path):
 @pytest.mark.parametrize(("realtime", "key", "phrase"), [
     ("priority: 120", "loop.realtime.priority", "must be at most 99, got 120"),
     ("process_priority: 50", "loop.realtime", r"process_priority \(50\) below the loop's priority \(50\)"),
+    ("process_priority: 49", "loop.realtime", r"process_priority \(49\) below the loop's priority \(50\) and its feedback"),
     ("priority: null\n    process_priority: 10", "loop.realtime", r"below the loop's priority \(None\)"),
     ("cpus: [1, 1]", "loop.realtime.cpus", r"distinct CPU numbers >= 0, got \[1, 1\]"),
 ])  # fmt: skip

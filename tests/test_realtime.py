@@ -81,10 +81,10 @@ def test_refused_without_required_the_loop_runs_normally_and_says_why():
     assert "'adaptor-loop-test'" in out.stderr and "the loop runs without it" in out.stderr  # the warning
 
 
-def test_threads_started_for_the_feedback_inherit_the_loops_priority(fifo_granted):
+def test_threads_started_for_the_feedback_run_just_below_the_loop(fifo_granted):
     """What ``feedback_threads`` relies on: a thread started in the block, and a thread that
-    one starts after the block ended (a device's per-connection thread), run at the loop's
-    priority; the calling thread is put back."""
+    one starts after the block ended (a device's per-connection thread), run one below the
+    loop's priority; the calling thread is put back."""
     from controller import realtime
     from controller.config import RealtimeConfig
 
@@ -108,8 +108,8 @@ def test_threads_started_for_the_feedback_inherit_the_loops_priority(fifo_grante
     assert sched() == before
     block_over.set()
     started.join(10.0)
-    expected = (os.SCHED_FIFO, 50) if fifo_granted else before
-    assert granted == (50 if fifo_granted else 0)
+    expected = (os.SCHED_FIFO, 49) if fifo_granted else before
+    assert granted == (49 if fifo_granted else 0)
     assert seen == {"device": expected, "connection": expected}
     with realtime.feedback_threads(RealtimeConfig(priority=None)) as granted:
         assert granted == 0 and sched() == before
@@ -192,10 +192,11 @@ def test_process_priority_puts_every_other_thread_of_the_service_below_the_loop(
     assert proc.returncode == 0, out
     assert len(policies) > 5, policies
     if fifo_granted:
-        # the loop's thread, the drivers' two receive threads and the simulation's five (each
-        # virtual PIPER's rx and tx, the physics)
-        assert sorted(policies.values()).count((os.SCHED_FIFO, 50)) == 8, policies
-        others = [p for p in policies.values() if p != (os.SCHED_FIFO, 50)]
+        # the loop's thread; one below it the drivers' two receive threads and the simulation's
+        # five (each virtual PIPER's rx and tx, the physics)
+        assert sorted(policies.values()).count((os.SCHED_FIFO, 50)) == 1, policies
+        assert sorted(policies.values()).count((os.SCHED_FIFO, 49)) == 7, policies
+        others = [p for p in policies.values() if p[0] != os.SCHED_FIFO]
         assert set(others) == {(os.SCHED_RR, 40)}, policies
     else:
         assert set(policies.values()) == {(os.SCHED_OTHER, 0)}, policies

@@ -69,8 +69,8 @@ def served(robots, service, tmp_path):
 
 
 def test_the_loop_and_the_threads_feeding_it_run_real_time(served, fifo_granted):
-    """service.yaml's loop.realtime (SCHED_FIFO 50): the loop's thread gets it, and so do the
-    threads that carry the arms' feedback to it (the drivers' receive threads, and the
+    """service.yaml's loop.realtime (SCHED_FIFO 50): the loop's thread gets it, and the threads
+    that carry the arms' feedback to it get 49 (the drivers' receive threads, and the
     simulation that plays the arms: the virtual devices and the physics); no other thread of
     the process does (zenoh's, the task worker, the publishers); status says what it got.
     Without the grant they all run normally and status says why (the refused case in detail:
@@ -92,9 +92,9 @@ def test_the_loop_and_the_threads_feeding_it_run_real_time(served, fifo_granted)
         assert os.sched_getscheduler(loop.native_id) == os.SCHED_FIFO
         assert os.sched_getparam(loop.native_id).sched_priority == 50
         assert reported == {"policy": "fifo", "priority": 50, "process_priority": 0, "cpus": [], "memory_locked": False,
-                            "drivers_priority": 50, "simulation_priority": 50, "problems": []}  # fmt: skip
+                            "drivers_priority": 49, "simulation_priority": 49, "problems": []}  # fmt: skip
         assert {tid: (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority) for tid in tids} \
-            == {tid: (os.SCHED_FIFO, 50) for tid in tids}  # fmt: skip
+            == {tid: (os.SCHED_FIFO, 49) for tid in tids}  # one below the loop: its tick preempts them
         loops = {t.native_id for t in threading.enumerate() if t.name.startswith("adaptor-loop-")}
         others = [int(tid) for tid in os.listdir("/proc/self/task") if int(tid) not in loops | tids]
         assert len(others) > 5  # zenoh's runtime, the task worker, the publishers, this one
