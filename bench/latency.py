@@ -6,8 +6,8 @@
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
 python-can ``virtual`` channels; ``--devices external``: an ``adaptor sim`` process) with the
 product's safety defaults and its loop thread's scheduling (``loop.realtime``: SCHED_FIFO 50 when
-the OS grants it; ``--realtime off``: the normal scheduler; ``process``: the other threads
-SCHED_RR 40 as well), optionally under other programs' CPU load (``--cpu-load N`` busy
+the OS grants it, its feedback threads 49; ``--realtime off``: the normal scheduler;
+``process``: the other threads SCHED_RR 40 as well), optionally under other programs' CPU load (``--cpu-load N`` busy
 processes). The operator is its own process, as a headset PC is: a zenoh peer on
 127.0.0.1 streaming PoseStamped (CDR) for the left arm at 72 Hz (a Quest's display rate;
 ``--rate-hz``) with the deadman held. Per pose:
@@ -243,7 +243,8 @@ def main() -> None:
                         help="virtual: devices in the service process; external: an adaptor sim process")
     parser.add_argument("--realtime", choices=("off", "loop", "process"),
                         help="instead of service.yaml's loop.realtime: off (the normal scheduler), loop (the loop's "
-                             "thread SCHED_FIFO 50), process (and every other thread SCHED_RR 40)")
+                             "thread SCHED_FIFO 50, its feedback threads 49), process (and every other thread "
+                             "SCHED_RR 40)")
     parser.add_argument("--cpu-load", type=int, default=0, metavar="N",
                         help="N busy processes at normal priority during the run (another program's load)")
     parser.add_argument("--switch-interval-ms", type=float, help="sys.setswitchinterval for this run")

@@ -11,7 +11,7 @@ adds one thing ros2_control does not have to think about: the loop needs the int
 which the service's other threads (zenoh's callbacks, the task worker) take for moments at a
 time. When another program loads the CPUs, such a thread can be preempted while it holds the
 lock, and the real-time loop then waits behind it. ``process_priority`` puts every other thread
-of the service on ``SCHED_RR`` below the loop for that case (off by default: a real-time process
+of the service on ``SCHED_RR`` below the loop and its feedback threads for that case (off by default: a real-time process
 that computes takes its CPUs from everything else).
 
 The operating system decides whether the service may do this. Unprivileged, Linux refuses
@@ -175,15 +175,15 @@ def apply(cfg: RealtimeConfig, process_problems: list[str] | None = None) -> Rea
 @contextmanager
 def feedback_threads(cfg: RealtimeConfig) -> Iterator[int]:
     """Threads started inside the block run ``SCHED_FIFO`` one below the loop's priority
-    (:func:`feedback_priority`): the threads that carry the arms' feedback to the loop. The service connects its drivers in such a block
-    (their receive threads), and starts the in-process simulation that plays the arms in one
-    (the virtual devices, the physics).
+    (:func:`feedback_priority`): the threads that carry the arms' feedback to the loop. The
+    service connects its drivers in such a block (their receive threads), and starts the
+    in-process simulation that plays the arms in one (the virtual devices, the physics).
 
     ros2_control reads its hardware in the real-time thread itself; here each driver decodes
     its bus in a thread of its own, and the loop judges the arm by what that thread stored. A
     real-time loop whose receive threads run at normal priority takes their CPU when the PC is
     overloaded: the feedback goes stale and the safety monitor stops the arms (two services on
-    a 2-core host did, in 2 of 5 runs of tests/test_fleet.py). The simulation stands for arms
+    a 2-core host did, in 2 of 8 runs of tests/test_fleet.py; 0 of 11 with this). The simulation stands for arms
     that compute on their own processors and are never starved by the PC. The threads mostly
     wait on their bus; each frame's work is short. Linux threads inherit the scheduling of the
     thread that starts them (a device's per-connection threads, a driver's reconnect), so the

@@ -70,8 +70,8 @@ def open_arms(
     any, and the real-time priority the virtual devices' threads got (0: none).
 
     ``direct`` (and any arm whose driver is ``mujoco``) uses in-process MuJoCo arms whose
-    physics the caller steps or starts; ``virtual`` starts the virtual devices on wall time, at
-    the loop's real-time priority (:func:`controller.realtime.feedback_threads`).
+    physics the caller steps or starts; ``virtual`` starts the virtual devices on wall time, one
+    below the loop's real-time priority (:func:`controller.realtime.feedback_threads`).
     """
     cfg = robot.config
     drivers = {name: arm.driver for name, arm in cfg.arms.items()}
