@@ -156,10 +156,11 @@ def _policies(pid: int) -> dict[int, tuple[int, int]]:
 
 
 def test_process_priority_puts_every_other_thread_of_the_service_below_the_loop(tmp_path, fifo_granted):
-    """``process_priority: 40``: in a running ``adaptor serve`` the loop's thread is SCHED_FIFO 50
-    (and the threads that carry the arms' feedback with it, tests/test_service.py), every other
-    thread (zenoh's runtime, the task worker, the status publisher) SCHED_RR 40, so none of them waits behind another program's load while
-    holding the interpreter lock the loop needs."""
+    """``process_priority: 40``: in a running ``adaptor serve`` the loop's thread is SCHED_FIFO 50,
+    the threads that carry the arms' feedback SCHED_FIFO 49 (tests/test_service.py), and every
+    other thread (zenoh's runtime, the task worker, the status publisher) SCHED_RR 40, so none
+    of them waits behind another program's load while holding the interpreter lock the loop
+    needs."""
     port = socket.socket()
     port.bind(("127.0.0.1", 0))
     cfg = {"robot_config": str(REPO / "config" / "robots" / "piper.yaml"), "devices": "virtual",
