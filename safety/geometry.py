@@ -786,6 +786,13 @@ class WorkspaceBox:
             total += e * e
         return math.sqrt(total)
 
+    def inside_margin_m(self, p: np.ndarray) -> float:
+        """Distance of ``p`` (3,) [m] from the nearest face, inside (0 on or outside the box)."""
+        margin = math.inf
+        for (lo, hi), v in zip(self._bounds, (float(p[0]), float(p[1]), float(p[2]))):
+            margin = min(margin, v - lo, hi - v)
+        return max(margin, 0.0) if math.isfinite(margin) else 0.0
+
     def contains(self, p: np.ndarray) -> bool:
         """``p`` (3,) [m] inside or on the box."""
         return self.outside_m(p) == 0.0
@@ -795,18 +802,26 @@ class WorkspaceBox:
         moving within the box or back towards it is allowed.
 
         ``p_step`` is the TCP after this tick's step, before braking (``p_next`` is where the
-        arm would come to rest). Outside and further out than ``p_now``, the step itself leaves
-        the box, and it is halted too. Each joint brakes on its own, so the TCP's path to the
-        rest point can rise before it falls. Judging the rest point alone let a hand held 9 cm
-        beyond the PIPER's wall walk the commanded TCP out a few hundredths of a millimetre
-        per tick, 4-10 mm in all (lock-step, hand at 15 cm/s).
+        arm would come to rest), (3,); or (k, 3): that, then points along the path braking
+        from there takes. Where any of them is outside and further out than ``p_now``, it is
+        halted too. Each joint brakes on its own and stops at its own time, so the TCP's path
+        to the rest point can rise before it falls. Judging the rest point alone let a hand
+        held 9 cm beyond the PIPER's wall walk the commanded TCP out a few hundredths of a
+        millimetre per tick, 4-10 mm in all (lock-step, hand at 15 cm/s); with the step, the
+        braking still carried it 0.7-2.9 mm past (8-25 cm/s), and with the path 0.1-0.3 mm.
         """
         out_now = self.outside_m(p_now)
         out_next = self.outside_m(p_next)
-        out_step = 0.0 if p_step is None else self.outside_m(p_step)
+        out_step = 0.0
+        if p_step is not None:  # the step, or the step and then points along the braking path
+            steps = np.atleast_2d(p_step)
+            outs = [self.outside_m(row) for row in steps]
+            worst = int(np.argmax(outs)) if not any(math.isnan(o) for o in outs) else 0
+            out_step = math.nan if any(math.isnan(o) for o in outs) else outs[worst]
+            p_step = steps[worst]
         if not (math.isfinite(out_now) and math.isfinite(out_next) and math.isfinite(out_step)):
             return ScaleDecision(0.0, True, ScaleReason.HALT_FOR_WORKSPACE, math.nan, 0.0, "non-finite TCP position")
-        for out, p, what in ((out_next, p_next, "would leave the workspace"), (out_step, p_step, "would step out of the workspace")):
+        for out, p, what in ((out_next, p_next, "would leave the workspace"), (out_step, p_step, "would step or brake out of the workspace")):
             if out > 0.0 and out > out_now + _DECREASE_TOL_M:
                 return ScaleDecision(
                     0.0, True, ScaleReason.HALT_FOR_WORKSPACE, out, 0.0,

@@ -280,6 +280,12 @@ class JointLimitFilter:
         return self._viable.copy()
 
     # -- the tick --------------------------------------------------------------------------------
+    def braking_path(self, q_rad: np.ndarray, v_rad_s: np.ndarray, a_rad_s2: np.ndarray, out: np.ndarray) -> int:
+        """The configurations this filter's braking would pass through from ``(q, v, a)``, one
+        row per tick into ``out`` (rows, n), until every joint rests or the rows run out; the
+        number of rows written (:func:`safety.limits_kernels.braking_path`)."""
+        return _k.braking_path(q_rad, v_rad_s, a_rad_s2, self._params, self.dt_s, out)
+
     def step(self, q_target_rad: np.ndarray, *, speed_scale: float = 1.0) -> FilterResult:
         """Filter one requested position command.
 

@@ -481,3 +481,36 @@ def lookahead_rest(
         w1 = w + acc * acc / (2.0 * j_max[j])
         brake = d1 + w1 * w1 / (2.0 * a_max[j]) + w1 * a_max[j] / (2.0 * j_max[j])
         out[j] = q_now[j] + step + direction * brake
+
+
+@njit(cache=True)
+def braking_path(q: np.ndarray, v: np.ndarray, a: np.ndarray, params: np.ndarray, dt: float, out: np.ndarray) -> int:
+    """The braking policy from ``(q, v, a)`` (all (n,), rad, rad/s, rad/s^2), every joint at
+    once, tick by tick, as the filter brakes a halted arm: the configuration after each tick is
+    written into ``out`` (rows, n) until every joint has come to rest or the rows run out.
+
+    Each joint stops at its own time, so the arm's path to the rest point is not the straight
+    line in joint space (nor its tool's path straight): the workspace check samples it.
+
+    Returns:
+        the number of rows written.
+    """
+    n = q.shape[0]
+    qq = q.copy()
+    vv = v.copy()
+    aa = a.copy()
+    for k in range(out.shape[0]):
+        moving = False
+        for j in range(n):
+            u = params[P_U, j]
+            if vv[j] == 0.0 and aa[j] == 0.0:
+                continue
+            moving = True
+            qq[j], vv[j], aa[j] = _brake_or_hold(qq[j], vv[j], aa[j], brake_accel(vv[j], aa[j], params[P_A, j], u, dt),
+                                                 u, dt)
+            if vv[j] == 0.0:
+                aa[j] = 0.0  # held: at rest from here
+        if not moving:
+            return k
+        out[k, :] = qq
+    return out.shape[0]

@@ -44,6 +44,10 @@ __all__ = ["ArmSafety", "EngagementRefused", "ImplausibleFeedback", "SafetyMonit
 
 _EPISODE_RELEASE_S = 0.1
 """How long a condition must stay off before its episode ends and a new start is a new event."""
+_BRAKING_SAMPLES = 6
+"""Configurations along a braking path the workspace check judges (each one forward kinematics)."""
+_BRAKING_TICKS = 400
+"""The longest braking path followed [ticks] (2 s at 200 Hz; a PIPER stops from 3 rad/s in 0.8 s)."""
 _SEVERITY = {FaultSeverity.PROTECTIVE: StopCategory.PROTECTIVE_STOP, FaultSeverity.EMERGENCY: StopCategory.ESTOP}
 _REASON_KIND = (
     (FilterReason.POSITION, SafetyEventKind.POSITION_LIMIT),
@@ -70,7 +74,9 @@ class ScaleProvider(Protocol):
     a true ``cartesian_only`` attribute is asked only about arms driven by Cartesian commands
     (teleop's IK), not about arms a joint-space source drives (:meth:`SafetyMonitor.set_joint_space`).
     One with a true ``uses_step`` attribute also gets ``q_step``, each arm's configuration after
-    this tick's step towards its request, before braking (``q_next`` is where braking ends).
+    this tick's step towards its request, before braking (``q_next`` is where braking ends), and
+    ``braking_path(arm)``, configurations (k, n) sampled along the path braking from that step
+    takes (computed when asked: it costs a braking simulation).
     """
 
     def scales(
@@ -151,6 +157,7 @@ class SafetyMonitor:
         self._ramp_start: dict[str, float] = {name: -math.inf for name in specs}
         self._scale: dict[str, float] = {name: 1.0 for name in specs}
         self._max_step = {name: spec.limits.velocity_max_rad_s * dt_s for name, spec in specs.items()}
+        self._path_buf = {name: np.empty((_BRAKING_TICKS, spec.n_joints)) for name, spec in specs.items()}
         tol = self.config.feedback_position_tolerance_rad
         self._believable = {name: (spec.limits.position_min_rad - tol, spec.limits.position_max_rad + tol)
                             for name, spec in specs.items()}  # fmt: skip
@@ -378,7 +385,8 @@ class SafetyMonitor:
                 asked = cartesian if getattr(provider, "cartesian_only", False) else q_next
                 if not asked:
                     continue
-                found = provider.scales(q_now, asked, q_step) if getattr(provider, "uses_step", False) \
+                found = provider.scales(q_now, asked, q_step, braking_path=lambda a: self._braking_samples(
+                    a, q_now[a], q_step[a], q_next[a])) if getattr(provider, "uses_step", False) \
                     else provider.scales(q_now, asked)  # fmt: skip
                 for arm, (scale, kind, value, limit, detail) in found.items():
                     if arm in scales:
@@ -426,6 +434,19 @@ class SafetyMonitor:
         lookahead_rest(q_now, q_request, f.v_rad_s, f.a_rad_s2, self._max_step[arm], lim.acceleration_max_rad_s2,
                        lim.jerk_max_rad_s3, self.dt_s, rest, step)  # fmt: skip
         return rest, step
+
+    def _braking_samples(self, arm: str, q_now: np.ndarray, q_step: np.ndarray, q_rest: np.ndarray) -> np.ndarray:
+        """(k, n): the configuration after this tick's step, a few along the path braking from
+        there takes (each joint stops at its own time, so the tool's path can bulge beyond both
+        ends: at a PIPER's workspace wall it rose 3-4 mm past its rest point), and the rest point."""
+        f = self.filters[arm]
+        lim = self.specs[arm].limits
+        v_step = (q_step - q_now) / self.dt_s
+        a_step = np.clip((v_step - f.v_rad_s) / self.dt_s, -lim.acceleration_max_rad_s2, lim.acceleration_max_rad_s2)
+        buf = self._path_buf[arm]
+        m = f.braking_path(q_step, v_step, a_step, buf)
+        rows = np.unique(np.linspace(0, m - 1, _BRAKING_SAMPLES).astype(np.int64)) if m > 0 else np.zeros(0, np.int64)
+        return np.vstack((q_step[None, :], buf[rows], q_rest[None, :]))
 
     def _ramp(self, arm: str, now_s: float) -> float:
         if now_s >= self._ramp_until[arm]:

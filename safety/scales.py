@@ -7,12 +7,12 @@ numbers behind it. :func:`build_scale_providers` makes the set a robot's config 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import pinocchio as pin
 
-from drivers.description import RobotDescription
+from drivers.description import PinocchioArm, RobotDescription
 
 from .config import SafetyConfig
 from .events import SafetyEventKind
@@ -69,15 +69,18 @@ class ProximityScale:
 
 
 class WorkspaceScale:
-    """Halts a TCP about to leave (or go further out of) its arm's box."""
+    """Halts a TCP about to leave (or go further out of) its arm's box: its rest point, this
+    tick's step, or (near a wall) a point on the way braking from the step takes."""
 
     uses_step = True
-    """:meth:`scales` also gets each arm's configuration after this tick's step (``q_step``)."""
+    """:meth:`scales` also gets each arm's configuration after this tick's step (``q_step``)
+    and the braking path from there (``braking_path``)."""
 
     def __init__(self, description: RobotDescription, boxes: Mapping[str, WorkspaceBox]) -> None:
         self.boxes = dict(boxes)
         self._arms = {arm: description.pinocchio_arm(arm) for arm in self.boxes}
         self._data = {arm: p.model.createData() for arm, p in self._arms.items()}
+        self._reach_m = {arm: _reach_bound_m(p) for arm, p in self._arms.items()}
 
     def _tcp(self, arm: str, q: np.ndarray) -> np.ndarray:
         p, data = self._arms[arm], self._data[arm]
@@ -85,10 +88,44 @@ class WorkspaceScale:
         return pin.updateFramePlacement(p.model, data, p.tcp_frame_id).translation.copy()
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray],
-               q_step: Mapping[str, np.ndarray] | None = None) -> Scales:  # fmt: skip
-        return _out({arm: box.decide(self._tcp(arm, q_now[arm]), self._tcp(arm, q_next[arm]),
-                                     None if q_step is None else self._tcp(arm, q_step[arm]))
-                     for arm, box in self.boxes.items() if arm in q_next}, SafetyEventKind.WORKSPACE)  # fmt: skip
+               q_step: Mapping[str, np.ndarray] | None = None,
+               braking_path: Callable[[str], np.ndarray] | None = None) -> Scales:  # fmt: skip
+        out = {}
+        for arm, box in self.boxes.items():
+            if arm not in q_next:
+                continue
+            p_now, p_next = self._tcp(arm, q_now[arm]), self._tcp(arm, q_next[arm])
+            decision = box.decide(p_now, p_next, None if q_step is None else self._tcp(arm, q_step[arm]))
+            # Each joint stops at its own time, so the TCP's path to the rest point can bulge
+            # past both ends (3 mm past a PIPER's wall). A joint turning by dq moves the TCP at
+            # most reach * dq: only closer to a wall than the reach bound times the joints'
+            # travel to rest (with a margin: the lookahead's rest is the closed form, the path
+            # the filter's own braking) is the path sampled (six forward kinematics).
+            if (not decision.halt and braking_path is not None
+                    and box.inside_margin_m(p_now) <= self._reach_m[arm] * _travel_rad(q_now[arm], q_next[arm])
+                    + _PATH_MARGIN_M):
+                path = braking_path(arm)
+                decision = box.decide(p_now, p_next, np.array([self._tcp(arm, q) for q in path]))
+            out[arm] = decision
+        return _out(out, SafetyEventKind.WORKSPACE)
+
+
+_PATH_MARGIN_M = 0.01
+"""Added to the bound on how far the TCP can go before the braking path is sampled [m]."""
+
+
+def _travel_rad(q_now: np.ndarray, q_rest: np.ndarray) -> float:
+    """The joints' travel to the rest point [rad], with half again as margin (a joint still
+    accelerating against its motion can turn back before it rests)."""
+    return 1.5 * float(np.abs(q_rest - q_now).sum())
+
+
+def _reach_bound_m(arm: PinocchioArm) -> float:
+    """An upper bound on any joint axis's distance to the TCP [m]: the sum of the link lengths
+    and the TCP's offset, so a joint turning by ``dq`` moves the TCP at most ``bound * dq``."""
+    model = arm.model
+    links = sum(float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(1, model.njoints))
+    return links + float(np.linalg.norm(model.frames[arm.tcp_frame_id].placement.translation))
 
 
 def build_scale_providers(

@@ -449,6 +449,19 @@ class TestWorkspaceBox:
         if halt:
             assert "out of the workspace" in decision.detail or "leave the workspace" in decision.detail
 
+    def test_a_braking_path_that_bulges_out_halts_though_both_its_ends_are_inside(self):
+        now, rest = np.array([0.59, 0.0, 0.3]), np.array([0.595, 0.0, 0.3])
+        inside = np.array([[0.592, 0.0, 0.3], [0.598, 0.0, 0.3], rest])
+        bulge = np.array([[0.592, 0.0, 0.3], [0.603, 0.0, 0.3], rest])
+        assert not self.BOX.decide(now, rest, inside).halt
+        decision = self.BOX.decide(now, rest, bulge)
+        assert decision.halt and "brake out of the workspace by 3.00 mm" in decision.detail
+        assert self.BOX.decide(now, rest, np.array([[0.592, np.nan, 0.3], rest])).halt  # non-finite
+
+    def test_inside_margin(self):
+        assert self.BOX.inside_margin_m(np.array([0.3, 0.0, 0.55])) == pytest.approx(0.05)
+        assert self.BOX.inside_margin_m(np.array([0.7, 0.0, 0.3])) == 0.0
+
     @pytest.mark.parametrize(
         ("lo", "hi"), [((0, 0, 0), (1, 1, 0)), ((0, 0), (1, 1)), ((0, 0, np.nan), (1, 1, 1))]
     )

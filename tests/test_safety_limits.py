@@ -376,3 +376,21 @@ class TestContract:
                 f.step(np.zeros(6), speed_scale=scale)
         with pytest.raises(ValueError, match="shape"):
             FilterResult(np.zeros(2), np.zeros(3), np.zeros(2), False, np.zeros(2, dtype=np.int64))
+
+
+def test_the_braking_path_is_the_filters_own_braking():
+    """``braking_path`` (what the workspace check samples) from a state is where the filter's
+    halted stream (``speed_scale=0``) goes from that state, tick by tick, until every joint
+    rests; the joints stop at different times."""
+    lim = _limits(3, 3.0, 5.0, 50.0)
+    f = JointLimitFilter(lim, 0.005)
+    q0, v0, a0 = np.array([0.1, -0.2, 0.3]), np.array([0.6, -0.3, 0.05]), np.array([4.0, -1.0, 0.0])
+    out = np.empty((400, 3))
+    m = f.braking_path(q0, v0, a0, out)
+    f.reset(q0, v0, a0)
+    halted = [f.step(np.zeros(3), speed_scale=0.0).position_rad.copy() for _ in range(m + 5)]
+    assert 20 < m < 400
+    np.testing.assert_allclose(out[:m], halted[:m], atol=1e-12)
+    assert np.allclose(halted[m - 1], halted[m + 4])  # at rest at its end
+    stopped = [int(np.flatnonzero(np.abs(np.diff(out[:m, j])) > 1e-12).max()) for j in range(3)]
+    assert len(set(stopped)) == 3, stopped  # each joint at its own time

@@ -380,3 +380,55 @@ def test_a_velocity_limit_event_reports_the_speed_the_request_asked_for():
     asked = (targets[k][0] - out[k - 1][0]) / DT
     assert events[0].joint == 0 and events[0].limit == 2.0
     assert events[0].value == pytest.approx(asked, rel=1e-9), (events[0], asked)
+
+
+@pytest.mark.parametrize("speed_m_s", [0.08, 0.15, 0.25])
+def test_the_commanded_tcp_stops_at_the_workspace_wall_braking_included(robots, service, speed_m_s):
+    """Lock-step PIPER, its left TCP's box 3 cm above home, the hand going 12 cm up: the
+    commanded TCP stays within 1 mm of the wall. Each joint brakes on its own and stops at its
+    own time, so the TCP's path to a rest point at the wall bulged past it: judging the rest
+    point and the step alone, the commanded TCP went 0.7, 2.9 and 1.2 mm past at these speeds;
+    with points along the braking path judged too, 0.1-0.3 mm."""
+    import mujoco
+    import pinocchio as pin
+
+    from controller.robot import build_runtime
+    from controller.teleop import OperatorInput
+    from drivers import Pose
+    from safety import WorkspaceConfig
+
+    loaded = robots["piper"]
+    wall_z = 0.204 + 0.03
+    box = {"left": WorkspaceConfig(min_xyz_m=(-0.15, -0.25, 0.0), max_xyz_m=(0.70, 0.75, wall_z)),
+           "right": loaded.config.safety.workspace["right"]}  # fmt: skip
+    cfg = loaded.config.model_copy(update={"safety": loaded.config.safety.model_copy(update={"workspace": box})})
+    rt = build_runtime(service, type(loaded)(loaded.path, cfg, loaded.description, loaded.arm_specs, loaded.buses),
+                       realtime=False)  # fmt: skip
+    arm = loaded.description.pinocchio_arm("left")
+    data = arm.model.createData()
+
+    def tcp(q: np.ndarray) -> pin.SE3:
+        pin.forwardKinematics(arm.model, data, np.asarray(q, dtype=float))
+        return pin.updateFramePlacement(arm.model, data, arm.tcp_frame_id)
+
+    loop = rt.loop
+    try:
+        loop.start()
+        home = tcp(rt.arms["left"].read(0.0).position_rad)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(home.rotation).reshape(9))
+        t0 = t = loop.clock.now()
+        loop.engage("left")
+        z = []
+        for _ in range(int(2.5 / loop.period_s)):
+            up = min(t - t0, 1.5) * speed_m_s
+            rt.channels["left"].inbox.push(OperatorInput(Pose(home.translation + [0.0, 0.0, up], quat, t), None))
+            loop.tick(t)
+            z.append(tcp(loop.commands["left"].position_rad).translation[2])
+            t += loop.period_s
+            loop.clock.sleep_until(t)
+    finally:
+        rt.close()
+    assert max(z) > wall_z - 0.002  # it went up to the wall
+    assert max(z) - wall_z < 0.001, f"{(max(z) - wall_z) * 1e3:.2f} mm past the wall"
+    assert any(e.kind is SafetyEventKind.WORKSPACE for e in rt.monitor.events)
