@@ -181,6 +181,10 @@ class JointLimitFilter:
                 self._max_steps, mode, np.full(self.n, np.nan), self._reasons,
             )
         _k.state_viable(state, self._params, self.dt_s, PASS_THROUGH_TOLERANCE, self._max_steps, self._viable)
+        # Called only near a workspace wall: compiled in a fresh checkout's first tick there, it
+        # stalled the loop 5 s into a loop_overrun stop.
+        rest = np.zeros(self.n)
+        self.braking_path(state[_k.S_Q].copy(), rest, rest.copy(), np.empty((2, self.n)))
 
     # -- state ---------------------------------------------------------------------------------
     def reset(
