@@ -816,9 +816,8 @@ class WorkspaceBox:
         if p_step is not None:  # the step, or the step and then points along the braking path
             steps = np.atleast_2d(p_step)
             outs = [self.outside_m(row) for row in steps]
-            worst = int(np.argmax(outs)) if not any(math.isnan(o) for o in outs) else 0
-            out_step = math.nan if any(math.isnan(o) for o in outs) else outs[worst]
-            p_step = steps[worst]
+            worst = int(np.argmax(outs))  # a NaN is the first maximum: the non-finite halt below
+            out_step, p_step = outs[worst], steps[worst]
         if not (math.isfinite(out_now) and math.isfinite(out_next) and math.isfinite(out_step)):
             return ScaleDecision(0.0, True, ScaleReason.HALT_FOR_WORKSPACE, math.nan, 0.0, "non-finite TCP position")
         for out, p, what in ((out_next, p_next, "would leave the workspace"), (out_step, p_step, "would step or brake out of the workspace")):

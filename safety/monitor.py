@@ -186,9 +186,8 @@ class SafetyMonitor:
             frozen = f.q_rad
             frozen.flags.writeable = False
             self._lookahead(arm, f.q_rad, frozen)
-            self._lookahead(arm, f.q_rad, f.q_rad)
             rest, step = self._lookahead(arm, f.q_rad, f.q_rad)
-            self._braking_samples(arm, f.q_rad, step, rest)
+            self._braking_samples(arm, f.q_rad, step)
 
     # -- compatibility views ---------------------------------------------------------------
     @property
@@ -388,7 +387,7 @@ class SafetyMonitor:
                 if not asked:
                     continue
                 found = provider.scales(q_now, asked, q_step, braking_path=lambda a: self._braking_samples(
-                    a, q_now[a], q_step[a], q_next[a])) if getattr(provider, "uses_step", False) \
+                    a, q_now[a], q_step[a])) if getattr(provider, "uses_step", False) \
                     else provider.scales(q_now, asked)  # fmt: skip
                 for arm, (scale, kind, value, limit, detail) in found.items():
                     if arm in scales:
@@ -437,18 +436,18 @@ class SafetyMonitor:
                        lim.jerk_max_rad_s3, self.dt_s, rest, step)  # fmt: skip
         return rest, step
 
-    def _braking_samples(self, arm: str, q_now: np.ndarray, q_step: np.ndarray, q_rest: np.ndarray) -> np.ndarray:
-        """(k, n): the configuration after this tick's step, a few along the path braking from
-        there takes (each joint stops at its own time, so the tool's path can bulge beyond both
-        ends: at a PIPER's workspace wall it rose 3-4 mm past its rest point), and the rest point."""
+    def _braking_samples(self, arm: str, q_now: np.ndarray, q_step: np.ndarray) -> np.ndarray:
+        """(k <= 6, n): configurations along the path braking from this tick's step takes, its
+        end included (each joint stops at its own time, so the tool's path can bulge beyond both
+        ends: at a PIPER's workspace wall it rose 3-4 mm past its rest point). The step and the
+        closed-form rest point are judged already."""
         f = self.filters[arm]
         lim = self.specs[arm].limits
         v_step = (q_step - q_now) / self.dt_s
         a_step = np.clip((v_step - f.v_rad_s) / self.dt_s, -lim.acceleration_max_rad_s2, lim.acceleration_max_rad_s2)
         buf = self._path_buf[arm]
         m = f.braking_path(q_step, v_step, a_step, buf)
-        rows = np.unique(np.linspace(0, m - 1, _BRAKING_SAMPLES).astype(np.int64)) if m > 0 else np.zeros(0, np.int64)
-        return np.vstack((q_step[None, :], buf[rows], q_rest[None, :]))
+        return buf[np.unique(np.linspace(0, m - 1, _BRAKING_SAMPLES).astype(np.int64))] if m > 0 else buf[:0]
 
     def _ramp(self, arm: str, now_s: float) -> float:
         if now_s >= self._ramp_until[arm]:

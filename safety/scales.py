@@ -100,7 +100,7 @@ class WorkspaceScale:
             # past both ends (3 mm past a PIPER's wall). A joint turning by dq moves the TCP at
             # most reach * dq: only closer to a wall than the reach bound times the joints'
             # travel to rest (with a margin: the lookahead's rest is the closed form, the path
-            # the filter's own braking) is the path sampled (six forward kinematics).
+            # the filter's own braking) is the path sampled (up to six forward kinematics).
             if (not decision.halt and braking_path is not None
                     and box.inside_margin_m(p_now) <= self._reach_m[arm] * _travel_rad(q_now[arm], q_next[arm])
                     + _PATH_MARGIN_M):
