@@ -105,7 +105,8 @@ class WorkspaceScale:
                     and box.inside_margin_m(p_now) <= self._reach_m[arm] * _travel_rad(q_now[arm], q_next[arm])
                     + _PATH_MARGIN_M):
                 path = braking_path(arm)
-                decision = box.decide(p_now, p_next, np.array([self._tcp(arm, q) for q in path]))
+                if len(path):  # empty: the step leaves the arm at rest
+                    decision = box.decide(p_now, p_next, np.array([self._tcp(arm, q) for q in path]))
             out[arm] = decision
         return _out(out, SafetyEventKind.WORKSPACE)
 

@@ -432,3 +432,22 @@ def test_the_commanded_tcp_stops_at_the_workspace_wall_braking_included(robots, 
     assert max(z) > wall_z - 0.002  # it went up to the wall
     assert max(z) - wall_z < 0.001, f"{(max(z) - wall_z) * 1e3:.2f} mm past the wall"
     assert any(e.kind is SafetyEventKind.WORKSPACE for e in rt.monitor.events)
+
+
+def test_an_empty_braking_path_at_a_wall_is_judged_without_it(robots):
+    """A step that leaves the arm at rest has no braking path: the workspace check then judges
+    the step and the rest point alone (an empty path once raised IndexError inside the tick)."""
+    from safety.geometry import WorkspaceBox
+    from safety.scales import WorkspaceScale
+
+    loaded = robots["piper"]
+    q = np.asarray(loaded.config.home_rad[:6], dtype=float)
+    arm = loaded.description.pinocchio_arm("left")
+    import pinocchio as pin
+
+    data = arm.model.createData()
+    pin.forwardKinematics(arm.model, data, q)
+    z = pin.updateFramePlacement(arm.model, data, arm.tcp_frame_id).translation[2]
+    check = WorkspaceScale(loaded.description, {"left": WorkspaceBox((-1.0, -1.0, -1.0), (1.0, 1.0, z + 0.001))})
+    found = check.scales({"left": q}, {"left": q}, {"left": q}, braking_path=lambda a: np.empty((0, 6)))
+    assert found["left"][0] == 1.0  # at rest 1 mm under the wall: free
