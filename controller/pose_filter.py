@@ -52,19 +52,17 @@ Implementation, shaped by where it runs: two filters, one per hand, inside a 200
 tick that also runs IK and trajectory generation, on a small CPU where every numpy call on a
 tiny array costs 1–3 µs of overhead.
 
-* The position and orientation filters are **one** filterpy ``KalmanFilter``, whose
-  ``get_prediction()`` and ``update()`` do all the Kalman math (``x = F·x``,
-  ``P = F·P·Fᵀ + Q``; gain, state and Joseph-form covariance update). The model is the
-  same on every axis (scalar noise parameters) and the axes never couple, so the 12-state
-  filter over ``[p, v, δθ, ω]`` with its 6-D measurement ``[p, δθ]`` has a covariance that
-  is the Kronecker product of a 4x4 covariance with I₃, for ever. The filter therefore holds
-  the 4x4 covariance of ``[p, v, δθ, ω]`` per axis and a (4, 3) state, one column per axis
-  x, y, z; its measurement is (2, 3).
-  filterpy's matrix equations run unchanged on a matrix state (with ``H`` passed to
-  ``update``, it takes ``z`` as it is) and give the 12-state filter's estimates (to rounding),
-  paying filterpy's per-call overhead once instead of for two 6-state filters.
-  ``get_prediction()`` is ``predict()`` without the copies to ``x_prior``/``P_prior``, which
-  nothing here reads; ``kf.x``/``kf.P`` are set from it.
+* The position and orientation filters are **one** Kalman filter. The model is the same on
+  every axis (scalar noise parameters) and the axes never couple, so the 12-state filter over
+  ``[p, v, δθ, ω]`` with its 6-D measurement ``[p, δθ]`` has a covariance that is the
+  Kronecker product of a 4x4 covariance with I₃, for ever. The filter therefore holds the 4x4
+  covariance of ``[p, v, δθ, ω]`` per axis and a (4, 3) state, one column per axis x, y, z;
+  its measurement is (2, 3). The predict and update are filterpy's equations (``x = F·x``,
+  ``P = F·P·Fᵀ + Q``; gain, state and Joseph-form covariance update) run on that matrix state
+  in one compiled kernel, ``_kalman_step``. filterpy itself ran them until its ``np.dot``
+  calls were found to release the interpreter lock a dozen times per sample, each a chance
+  for another thread to hold the control loop up (``pose_filter_kernels.py``); the tests
+  check the kernel against filterpy.
 * ``F``, ``Q`` and ``z`` are built once, and only their dt- and sample-dependent entries are
   rewritten in place.
 * The scalar arithmetic around the filter (the gates, the quaternion algebra, filling ``F``,
@@ -81,7 +79,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from pydantic import Field
 
 from drivers.config import ConfigModel
@@ -114,7 +111,9 @@ from .pose_filter_kernels import (
     _Z,
     _fold,
     _gate,
-    _make_inverse_2x2,
+    _R_POS,
+    _R_ROT,
+    _kalman_step,
     _predict_pose,
     _quat_canonical,
 )
@@ -261,9 +260,8 @@ class PoseFilter:
 
         # One filter for position and orientation: the state's rows are [p, v, δθ, ω] and its
         # columns the axes x, y, z; the measurement's rows are [p, δθ].
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.x = np.zeros((4, 3))
-        kf.P = np.diag(
+        self._x = np.zeros((4, 3))
+        self._p0 = np.diag(
             [
                 config.position_noise_m**2,
                 _INITIAL_VELOCITY_STD_M_S**2,
@@ -271,16 +269,11 @@ class PoseFilter:
                 _INITIAL_ANGULAR_VELOCITY_STD_RAD_S**2,
             ]
         )
-        kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-        kf.R = np.diag([config.position_noise_m**2, config.orientation_noise_rad**2])
-        # F, Q and z are views into the buffer, where _gate writes their entries for each step.
-        kf.F = buf[_F : _F + 16].reshape(4, 4)
-        kf.F[...] = np.eye(4)
-        kf.Q = buf[_Q : _Q + 16].reshape(4, 4)
-        kf.inv = _make_inverse_2x2()  # filterpy's hook for S⁻¹; np.linalg.inv is slow on 2x2
-        self._kf = kf
-        self._p0 = kf.P.copy()
-        self._z = buf[_Z : _Z + 6].reshape(2, 3)
+        self._cov = self._p0.copy()
+        buf[_R_POS] = config.position_noise_m**2
+        buf[_R_ROT] = config.orientation_noise_rad**2
+        # F starts as the identity and Q as zeros; _gate writes their dt-dependent entries.
+        buf[_F : _F + 16].reshape(4, 4)[...] = np.eye(4)
         # estimate() writes its result here, and Pose copies it.
         self._est_position = buf[_EST_P : _EST_P + 3]
         self._est_quat = buf[_EST_Q : _EST_Q + 4]
@@ -401,10 +394,8 @@ class PoseFilter:
             pose.position_m, pose.quat_wxyz, pose.stamp_s, last, self._buf
         )
         if outcome == _ACCEPT:
-            kf = self._kf
-            kf.x, kf.P = kf.get_prediction()  # F and Q were set by _gate
-            kf.update(self._z, H=kf.H)  # with H given, filterpy takes z as it is: (2, 3)
-            _fold(kf.x, self._buf)
+            _kalman_step(self._x, self._cov, self._buf)  # F, Q and z were set by _gate
+            _fold(self._x, self._buf)
             self._last_stamp_s = pose.stamp_s
             self._n_accepted += 1
             return FilterUpdate(_ACCEPTED, jump_m, jump_rad)
@@ -432,10 +423,9 @@ class PoseFilter:
 
         The unit quaternion of the sample is in the buffer, where _gate left it.
         """
-        kf = self._kf
-        kf.x = np.zeros((4, 3))
-        kf.x[0] = pose.position_m
-        kf.P = self._p0.copy()
+        self._x[...] = 0.0
+        self._x[0] = pose.position_m
+        self._cov[...] = self._p0
         buf = self._buf
         buf[_P : _P + 3] = pose.position_m
         buf[_V : _V + 3] = 0.0

@@ -1,10 +1,15 @@
-"""Numba-compiled numeric core of :mod:`controller.pose_filter` (gates, quaternion algebra, fold).
+"""Numba-compiled numeric core of :mod:`controller.pose_filter`: gates, Kalman step, quaternion algebra, fold.
 
-The Kalman math itself is filterpy's; what made a CPython filter step cost more than the filter
-was the scalar arithmetic around it: the gates, the quaternion products and exp/log maps,
-filling ``F``, ``Q`` and ``z``, folding ``δθ`` and ``estimate``'s prediction, each a handful of
-tiny numpy calls at ~1-3 µs of overhead apiece. These kernels do that arithmetic in one
-compiled call over one buffer of floats, whose layout is below. They are private to
+The scalar arithmetic around the filter (the gates, the quaternion products and exp/log maps,
+filling ``F``, ``Q`` and ``z``, folding ``δθ`` and ``estimate``'s prediction) was a handful of
+tiny numpy calls at ~1-3 µs of overhead apiece, more than the filter itself. The Kalman predict
+and update were filterpy's; they are a kernel too (:func:`_kalman_step`, the same equations,
+checked against filterpy in ``tests/test_pose_filter.py``) because filterpy's ``np.dot`` calls
+release the interpreter lock, a dozen times per sample. In the control tick every release lets
+another thread (a driver's receiver, a virtual device) take the interpreter, and the loop then
+waits until that thread gives it back: up to the 5 ms switch interval. A compiled kernel keeps
+the lock. These kernels do the arithmetic in one compiled call over one buffer of floats,
+whose layout is below. They are private to
 ``pose_filter.py``; the ndarray forms at the end exist so ``tests/test_pose_filter.py`` can
 check the quaternion maps against scipy. ``cache=True`` stores the machine code next to this
 file, so only the first run on a machine pays the compile time, and the explicit signatures
@@ -14,8 +19,6 @@ compile the kernels ``PoseFilter`` calls at import, not at the first sample.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-
 import numpy as np
 from numba import njit, types
 
@@ -47,7 +50,9 @@ _MAX_JUMP_M = 71
 _MAX_JUMP_RAD = 72
 _MAX_GAP_S = 73
 _MAX_EXTRAPOLATION_S = 74
-_BUF_SIZE = 75
+_R_POS = 75  # the measurement noise variances: position, orientation
+_R_ROT = 76
+_BUF_SIZE = 77
 
 # What _gate decided.
 _ACCEPT = 0
@@ -60,6 +65,8 @@ _OUT_OF_ORDER = 6
 
 _NO_STAMP = math.nan  # "no sample accepted yet", for the kernels
 
+_LinAlgError = np.linalg.LinAlgError
+
 _SMALL_ANGLE_SQ = _SMALL_ANGLE_RAD**2
 
 # The kernels the filter calls are compiled for these types when this module is imported (or
@@ -68,7 +75,6 @@ _SMALL_ANGLE_SQ = _SMALL_ANGLE_RAD**2
 _VECTOR = types.Array(types.float64, 1, "C", readonly=True)
 _BUFFER = types.Array(types.float64, 1, "C")
 _MATRIX = types.Array(types.float64, 2, "C")
-_ANY_MATRIX = types.Array(types.float64, 2, "A", readonly=True)
 
 
 @njit(cache=True)
@@ -191,6 +197,63 @@ def _gate(
     return _ACCEPT, jump_m, jump_rad
 
 
+@njit(cache=True)
+def _product(a: np.ndarray, b: np.ndarray, transpose_b: bool) -> np.ndarray:
+    """``a·b`` (``a·bᵀ`` with ``transpose_b``) of small matrices, in loops: numpy's ``dot``
+    would release the interpreter lock, and BLAS costs more than the arithmetic at 4x4."""
+    n, m = a.shape
+    k = b.shape[0] if transpose_b else b.shape[1]
+    out = np.zeros((n, k))
+    for i in range(n):
+        for j in range(k):
+            acc = 0.0
+            for r in range(m):
+                acc += a[i, r] * (b[j, r] if transpose_b else b[r, j])
+            out[i, j] = acc
+    return out
+
+
+@njit(types.void(_MATRIX, _MATRIX, _BUFFER), cache=True)
+def _kalman_step(x: np.ndarray, P: np.ndarray, buf: np.ndarray) -> None:
+    """The predict and update of one accepted sample, in place on the (4, 3) state ``x`` and
+    its (4, 4) per-axis covariance ``P``, with F, Q and z from ``buf`` (written by ``_gate``).
+
+    filterpy's equations: ``x = F·x``, ``P = F·P·Fᵀ + Q``; then with ``H`` picking the rows
+    p and δθ: ``S = H·P·Hᵀ + R``, ``K = P·Hᵀ·S⁻¹``, ``x += K·(z − H·x)`` and the Joseph form
+    ``P = (I − K·H)·P·(I − K·H)ᵀ + K·R·Kᵀ``, which stays symmetric and positive definite.
+
+    Raises:
+        np.linalg.LinAlgError: the innovation covariance is singular.
+    """
+    F = buf[_F : _F + 16].reshape((4, 4))
+    Q = buf[_Q : _Q + 16].reshape((4, 4))
+    xp = _product(F, x, False)
+    Pp = _product(_product(F, P, False), F, True) + Q
+    r_pos, r_rot = buf[_R_POS], buf[_R_ROT]
+    a, b, c, d = Pp[0, 0] + r_pos, Pp[0, 2], Pp[2, 0], Pp[2, 2] + r_rot
+    det = a * d - b * c
+    if det == 0.0:
+        raise _LinAlgError("singular innovation covariance")
+    s00, s01, s10, s11 = d / det, -b / det, -c / det, a / det
+    K = np.zeros((4, 2))
+    for i in range(4):  # K = P·Hᵀ·S⁻¹, P·Hᵀ being P's columns 0 and 2
+        K[i, 0] = Pp[i, 0] * s00 + Pp[i, 2] * s10
+        K[i, 1] = Pp[i, 0] * s01 + Pp[i, 2] * s11
+    for k in range(3):
+        y0 = buf[_Z + k] - xp[0, k]
+        y1 = buf[_Z + 3 + k] - xp[2, k]
+        for i in range(4):
+            x[i, k] = xp[i, k] + K[i, 0] * y0 + K[i, 1] * y1
+    A = np.eye(4)  # I − K·H: K's columns go to the state's columns 0 and 2
+    for i in range(4):
+        A[i, 0] -= K[i, 0]
+        A[i, 2] -= K[i, 1]
+    P[...] = _product(_product(A, Pp, False), A, True)
+    for i in range(4):
+        for j in range(4):
+            P[i, j] += K[i, 0] * r_pos * K[j, 0] + K[i, 1] * r_rot * K[j, 1]
+
+
 @njit(types.void(_MATRIX, _BUFFER), cache=True)
 def _fold(x: np.ndarray, buf: np.ndarray) -> None:
     """After the update: fold δθ into q_pred, making the new q_ref, and zero it in ``x``.
@@ -228,49 +291,6 @@ def _predict_pose(buf: np.ndarray, now: float, last: float) -> float:
 
 
 # ------------------------------------------------------------------------------- helpers
-
-
-def _make_inverse_2x2() -> Callable[[np.ndarray], np.ndarray]:
-    """An inverse for filterpy's ``inv`` hook that writes into one reused (2, 2) buffer.
-
-    filterpy uses the result at once (K = P·Hᵀ·S⁻¹) and keeps it only as ``kf.SI``.
-    """
-    out = np.zeros((2, 2))
-
-    def inverse(m: np.ndarray) -> np.ndarray:
-        _inverse_2x2_into(m, out)
-        return out
-
-    return inverse
-
-
-_LinAlgError = np.linalg.LinAlgError
-
-
-@njit(types.void(_ANY_MATRIX, _MATRIX), cache=True)
-def _inverse_2x2_into(m: np.ndarray, out: np.ndarray) -> None:
-    """Inverse of the (2, 2) matrix ``m`` by the adjugate, into ``out``.
-
-    Raises:
-        np.linalg.LinAlgError: ``m`` is singular.
-    """
-    a, b, c, d = m[0, 0], m[0, 1], m[1, 0], m[1, 1]
-    det = a * d - b * c
-    if det == 0.0:
-        raise _LinAlgError("singular innovation covariance")
-    r = 1.0 / det
-    out[0, 0] = d * r
-    out[0, 1] = -b * r
-    out[1, 0] = -c * r
-    out[1, 1] = a * r
-
-
-def _inv_2x2(m: np.ndarray) -> np.ndarray:
-    """Inverse of a (2, 2) matrix by the adjugate: the innovation covariance, always well
-    conditioned (it contains R), where np.linalg.inv spends most of its time in overhead."""
-    out = np.empty((2, 2))
-    _inverse_2x2_into(m, out)
-    return out
 
 
 def _quat_canonical(q: list[float]) -> tuple[float, ...]:

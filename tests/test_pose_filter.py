@@ -784,7 +784,7 @@ def test_kernels_are_compiled_once_for_the_types_they_get() -> None:
     writable.position_m.setflags(write=True)  # Pose's arrays are read-only, but a copy may not be
     f.update(writable)
     m = kernels_module
-    for kernel in (m._gate, m._fold, m._predict_pose, m._inverse_2x2_into):
+    for kernel in (m._gate, m._fold, m._predict_pose, m._kalman_step):
         assert len(kernel.signatures) == 1, kernel
 
 # ------------------------------------------------------------------------------- quaternion helpers
@@ -816,11 +816,95 @@ def test_rotvec_maps_are_accurate_at_small_angles(angle_rad: float) -> None:
     np.testing.assert_allclose(kernels_module._rotvec_from_quat(q), r, rtol=1e-9, atol=1e-20)
 
 
-def test_inverse_2x2_matches_numpy() -> None:
-    rng = np.random.default_rng(17)
-    for _ in range(50):
-        a = rng.normal(0.0, 1.0, (2, 2))
-        s = a @ a.T + 1e-3 * np.eye(2)
-        np.testing.assert_allclose(kernels_module._inv_2x2(s) @ s, np.eye(2), atol=1e-8)
+def _random_step_buffer(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A (4, 3) state, a (4, 4) SPD covariance and a buffer with F, Q, z and R for one step."""
+    buf = np.zeros(kernels_module._BUF_SIZE)
+    dt = rng.uniform(0.002, 0.05)
+    F = np.eye(4)
+    F[0, 1] = F[2, 3] = dt
+    a = rng.normal(0.0, 1.0, (4, 4))
+    Q = a @ a.T * 1e-4
+    buf[kernels_module._F : kernels_module._F + 16] = F.ravel()
+    buf[kernels_module._Q : kernels_module._Q + 16] = Q.ravel()
+    buf[kernels_module._Z : kernels_module._Z + 6] = rng.normal(0.0, 0.1, 6)
+    buf[kernels_module._R_POS] = rng.uniform(1e-7, 1e-4)
+    buf[kernels_module._R_ROT] = rng.uniform(1e-6, 1e-3)
+    b = rng.normal(0.0, 1.0, (4, 4))
+    return rng.normal(0.0, 0.1, (4, 3)), b @ b.T + 1e-3 * np.eye(4), buf
+
+
+def test_the_kalman_step_kernel_is_filterpys_predict_and_update() -> None:
+    """``_kalman_step`` against filterpy's ``predict()`` + ``update(z, H=H)`` on the same
+    matrix state (filterpy takes a (4, 3) state and a (2, 3) measurement as they are)."""
+    rng = np.random.default_rng(23)
+    H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    for _ in range(200):
+        x, P, buf = _random_step_buffer(rng)
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.x, kf.P, kf.H = x.copy(), P.copy(), H
+        kf.F = buf[kernels_module._F : kernels_module._F + 16].reshape(4, 4).copy()
+        kf.Q = buf[kernels_module._Q : kernels_module._Q + 16].reshape(4, 4).copy()
+        kf.R = np.diag([buf[kernels_module._R_POS], buf[kernels_module._R_ROT]])
+        kf.predict()
+        kf.update(buf[kernels_module._Z : kernels_module._Z + 6].reshape(2, 3).copy(), H=H)
+        kernels_module._kalman_step(x, P, buf)
+        np.testing.assert_allclose(x, kf.x, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(P, kf.P, rtol=1e-9, atol=1e-16)
+        np.testing.assert_allclose(P, P.T, rtol=1e-14, atol=1e-15)  # symmetric to rounding
+
+
+def test_a_singular_innovation_covariance_raises() -> None:
+    x, P, buf = _random_step_buffer(np.random.default_rng(5))
+    P[...] = 0.0
+    buf[kernels_module._Q : kernels_module._Q + 16] = 0.0
+    buf[kernels_module._R_POS] = 0.0
     with pytest.raises(np.linalg.LinAlgError):
-        kernels_module._inv_2x2(np.zeros((2, 2)))
+        kernels_module._kalman_step(x, P, buf)
+
+
+def test_an_update_keeps_the_interpreter_lock() -> None:
+    """The control loop updates the filter inside its tick; a call that releases the GIL lets
+    another thread (a driver's receiver, a virtual device) take the interpreter, and the loop
+    waits until it is handed back. With a switch interval of 10 s no thread can take the lock
+    from this one: a thread that yields at once (``sleep(0)``) runs only where this one releases
+    it. It must not run during a stream of filter updates; the probe (``np.dot``, which releases
+    it) shows that it would."""
+    import sys
+    import threading
+    import time
+
+    ran = 0
+    stop = threading.Event()
+
+    def yielder() -> None:
+        nonlocal ran
+        while not stop.is_set():
+            ran += 1
+            time.sleep(0)
+
+    f = PoseFilter()
+    poses = [Pose(np.array([0.3, 0.0, 0.3 + 1e-4 * k]), IDENTITY_WXYZ, 1.0 + k * DT_S) for k in range(300)]
+    f.update(poses[0])
+    f.update(poses[1])  # compiled and cached before the measurement
+    old = sys.getswitchinterval()
+    thread = threading.Thread(target=yielder, daemon=True)
+    try:
+        sys.setswitchinterval(10.0)
+        thread.start()
+        while ran == 0:
+            time.sleep(0.001)
+        before = ran
+        for pose in poses[2:]:
+            assert f.update(pose).status is FilterStatus.ACCEPTED
+        during_updates = ran - before
+        a = np.eye(4)
+        before = ran
+        for _ in range(300):
+            np.dot(a, a)
+        during_probe = ran - before
+    finally:
+        stop.set()
+        sys.setswitchinterval(old)
+        thread.join(timeout=5.0)
+    assert during_probe > 0, "the probe did not release the GIL: the test cannot see a release"
+    assert during_updates == 0
