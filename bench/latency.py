@@ -32,7 +32,9 @@ zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.
 operator_rate_hz, loop_scheduling (what the loop's thread got), process_priority,
 cpu_load_processes, and the
 split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
-and drain_to_bus_ms_* (the tick's compute up to the frame).
+and drain_to_bus_ms_* (the tick's compute up to the frame); and how cold this host leaves a
+tick's code: ik_back_to_back_us_* and ik_one_period_apart_us_* (one IK step timed right after the
+last, and after a busy wait of one period; see ``_cache_probe``).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 
 from controller.config import VirtualDevicesConfig, load_service_config  # noqa: E402
+from controller.ik import DifferentialIK, IKOutput  # noqa: E402
 from controller.ros_msgs import JoyInput, encode_joy, encode_pose_stamped  # noqa: E402
 from controller.service import RobotService  # noqa: E402
 from drivers import Pose  # noqa: E402
@@ -115,6 +118,39 @@ def _operator(op_port: int, seconds: float, prefix: str, rate_hz: float) -> None
     print(json.dumps(puts), flush=True)
 
 
+def _cache_probe(robot, period_s: float, samples: int = 400) -> dict[str, float]:  # noqa: ANN001 - a LoadedRobot
+    """How much colder a tick's code runs on this host than the same code run back to back.
+
+    One IK step of the left arm (the loop's, same config) is timed right after the previous
+    one, and again after a busy wait of one control period minus 0.5 ms, i.e. where the next
+    tick would call it. The thread never sleeps, so its own scheduling plays no part: what
+    the second figure adds is what the host did to the caches in between (on a shared VM,
+    other tenants on the same physical core). On a robot PC with the loop on an isolated
+    core the two should be close; the loop's tick, which runs once a period, pays the second.
+    """
+    spec = robot.arm_specs["left"]
+    ik = DifferentialIK(robot.description.pinocchio_arm("left"), spec.limits, robot.config.ik)
+    out = IKOutput(spec.n_joints)
+    q = np.asarray(robot.config.home_rad, dtype=float)
+    tcp = ik.forward(q)
+
+    def timed(gap_s: float) -> np.ndarray:
+        out_s = []
+        for i in range(samples):
+            end = time.perf_counter() + gap_s
+            while time.perf_counter() < end:
+                pass
+            t0 = time.perf_counter()
+            ik.solve(tcp.translation + 1e-3 * np.sin(i), tcp.rotation, q, period_s, out)
+            out_s.append(time.perf_counter() - t0)
+        return np.array(out_s) * 1e6
+
+    warm, spaced = timed(0.0), timed(max(0.0, period_s - 5e-4))
+    return {"ik_back_to_back_us_p50": float(np.median(warm)), "ik_one_period_apart_us_p50": float(np.median(spaced)),
+            "ik_back_to_back_us_p99": float(np.percentile(warm, 99)),
+            "ik_one_period_apart_us_p99": float(np.percentile(spaced, 99))}  # fmt: skip
+
+
 def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0,
         realtime: str | None = None, cpu_load: int = 0) -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
@@ -124,6 +160,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         rt = service.loop.realtime.model_copy(update={"priority": None if realtime == "off" else 50,
                                                       "process_priority": 40 if realtime == "process" else None})
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"realtime": rt})})
+    host = _cache_probe(robot, robot.config.dt_s)  # before anything else runs in this process
     tmp = Path(tempfile.mkdtemp(prefix="adaptor-latency-"))
     port, op_port = _port(), _port()
     service = service.model_copy(update={
@@ -230,7 +267,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         "loop_period_p99_ms": st.period_p99_s * 1e3, "loop_compute_p99_ms": st.compute_p99_s * 1e3,
         "missed_deadlines": st.missed_deadlines, "safety_events": len(events), "loop_scheduling": loop_sched,
         "process_priority": granted.process_priority, "cpu_load_processes": cpu_load,
-        "safety_event_kinds": ",".join(sorted(set(events))),
+        "safety_event_kinds": ",".join(sorted(set(events))), **host,
     }  # fmt: skip
 
 
@@ -270,6 +307,9 @@ def main() -> None:
     print(f"{'pose put -> first CAN joint frame (0x155)':44s}{r['pose_to_bus_ms_p50']:10.3f}{r['pose_to_bus_ms_p99']:10.3f}")
     print(f"{'  of which put -> drained by a tick':44s}{r['put_to_drain_ms_p50']:10.3f}{r['put_to_drain_ms_p99']:10.3f}")
     print(f"{'  of which drained -> frame (tick compute)':44s}{r['drain_to_bus_ms_p50']:10.3f}{r['drain_to_bus_ms_p99']:10.3f}")
+    print(f"{'host: one IK step back to back (us)':44s}{r['ik_back_to_back_us_p50']:10.1f}{r['ik_back_to_back_us_p99']:10.1f}")
+    print(f"{'host: the same IK step one period apart (us)':44s}{r['ik_one_period_apart_us_p50']:10.1f}"
+          f"{r['ik_one_period_apart_us_p99']:10.1f}")
     print(f"control period {r['control_period_ms']:.1f} ms; target p99 <= {r['target_ms']:.1f} ms; "
           f"{r['matched']}/{r['poses']} poses matched; loop period p99 {r['loop_period_p99_ms']:.2f} ms, "
           f"compute p99 {r['loop_compute_p99_ms']:.2f} ms, missed deadlines {r['missed_deadlines']}, "
