@@ -1,7 +1,7 @@
 """Teleop latency through the service: a zenoh pose publish to the first CAN frame out.
 
     python bench/latency.py [--seconds 15] [--rate-hz 72] [--devices virtual|external]
-                            [--realtime off|loop|process] [--cpu-load N]
+                            [--realtime off|loop|process] [--cpu-load N] [--in-service-probe]
 
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
 python-can ``virtual`` channels; ``--devices external``: an ``adaptor sim`` process) with the
@@ -34,7 +34,10 @@ cpu_load_processes, and the
 split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
 and drain_to_bus_ms_* (the tick's compute up to the frame); and how cold this host leaves a
 tick's code: ik_back_to_back_us_* and ik_one_period_apart_us_* (one IK step timed right after the
-last, and after a busy wait of one period; see ``_cache_probe``).
+last, and after a busy wait of one period; see ``_cache_probe``). ``--in-service-probe`` also
+times the loop's own IK steps against the same step repeated at once (service_ik_first_us_p50,
+service_ik_again_us_p50); it adds that repeat to every tick, so such a run's latency is not
+the product's.
 """
 
 from __future__ import annotations
@@ -151,8 +154,30 @@ def _cache_probe(robot, period_s: float, samples: int = 400) -> dict[str, float]
             "ik_one_period_apart_us_p99": float(np.percentile(spaced, 99))}  # fmt: skip
 
 
+def _repeat_ik(node: RobotService) -> tuple[list[float], list[float]]:
+    """``--in-service-probe``: every IK step of the left arm's teleop is run a second time at
+    once on a copy of its seed, into a scratch output. Returns the lists the two durations go
+    to [s]: the first is the tick's own (cold) call, the second the same work warm."""
+    ik = node.runtime.channels["left"].ik
+    solve, first, again = ik.solve, [], []
+    scratch = IKOutput(node.runtime.arms["left"].spec.n_joints)
+
+    def solve_twice(target_p, target_r, q_seed, dt_s, out, q_reference_rad=None):  # noqa: ANN001, ANN202
+        seed = q_seed.copy()
+        t0 = time.perf_counter()
+        status = solve(target_p, target_r, q_seed, dt_s, out, q_reference_rad)
+        t1 = time.perf_counter()
+        solve(target_p, target_r, seed, dt_s, scratch, q_reference_rad)
+        first.append(t1 - t0)
+        again.append(time.perf_counter() - t1)
+        return status
+
+    ik.solve = solve_twice  # type: ignore[method-assign]
+    return first, again
+
+
 def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0,
-        realtime: str | None = None, cpu_load: int = 0) -> dict[str, float]:
+        realtime: str | None = None, cpu_load: int = 0, in_service_probe: bool = False) -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
     if stagger is not None:
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"stagger_input": stagger})})
@@ -204,6 +229,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         return send(msg, timeout)
 
     bus.send = timed_send  # type: ignore[method-assign]
+    probe = _repeat_ik(node) if in_service_probe else None
     node.start()  # declares the polled pose inbox
     inbox = node.runtime.channels["left"].inbox
     drains: list[tuple[float, int]] = []  # (time, poses drained), in the loop's tick
@@ -268,6 +294,9 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         "missed_deadlines": st.missed_deadlines, "safety_events": len(events), "loop_scheduling": loop_sched,
         "process_priority": granted.process_priority, "cpu_load_processes": cpu_load,
         "safety_event_kinds": ",".join(sorted(set(events))), **host,
+        **({} if probe is None else {
+            "service_ik_first_us_p50": float(np.median(probe[0]) * 1e6),
+            "service_ik_again_us_p50": float(np.median(probe[1]) * 1e6)}),
     }  # fmt: skip
 
 
@@ -285,6 +314,10 @@ def main() -> None:
     parser.add_argument("--cpu-load", type=int, default=0, metavar="N",
                         help="N busy processes at normal priority during the run (another program's load)")
     parser.add_argument("--switch-interval-ms", type=float, help="sys.setswitchinterval for this run")
+    parser.add_argument("--in-service-probe", action="store_true",
+                        help="run every left-arm IK step of the loop twice and report both durations (the tick's "
+                             "cold call, the same work warm); adds one IK step to each tick, so the latency figures "
+                             "of such a run are not the product's")
     parser.add_argument("--operator", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the child process
     parser.add_argument("--prefix", default="adaptor/piper", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -296,7 +329,7 @@ def main() -> None:
     if not args.rate_hz > 0:
         parser.error(f"--rate-hz must be > 0, got {args.rate_hz}")
     r = run(args.seconds, None if args.stagger is None else args.stagger == "on", args.devices, args.rate_hz,
-            args.realtime, args.cpu_load)
+            args.realtime, args.cpu_load, args.in_service_probe)
     print(f"Teleop latency through adaptor serve: PIPER, virtual CAN, zenoh on 127.0.0.1, {args.rate_hz:g} Hz poses, "
           f"devices {args.devices}, loop thread {r['loop_scheduling']}, other threads "
           f"{'rr ' + str(r['process_priority']) if r['process_priority'] else 'other'}, {args.cpu_load} busy processes, "
@@ -310,6 +343,9 @@ def main() -> None:
     print(f"{'host: one IK step back to back (us)':44s}{r['ik_back_to_back_us_p50']:10.1f}{r['ik_back_to_back_us_p99']:10.1f}")
     print(f"{'host: the same IK step one period apart (us)':44s}{r['ik_one_period_apart_us_p50']:10.1f}"
           f"{r['ik_one_period_apart_us_p99']:10.1f}")
+    if "service_ik_first_us_p50" in r:
+        print(f"{'in the service: IK step in the tick (us)':44s}{r['service_ik_first_us_p50']:10.1f}")
+        print(f"{'in the service: the same step again (us)':44s}{r['service_ik_again_us_p50']:10.1f}")
     print(f"control period {r['control_period_ms']:.1f} ms; target p99 <= {r['target_ms']:.1f} ms; "
           f"{r['matched']}/{r['poses']} poses matched; loop period p99 {r['loop_period_p99_ms']:.2f} ms, "
           f"compute p99 {r['loop_compute_p99_ms']:.2f} ms, missed deadlines {r['missed_deadlines']}, "
