@@ -135,7 +135,10 @@ def build_runtime(
     mode: DevicesMode = devices or (service.devices if realtime else "direct")
     if not realtime and mode != "direct":
         raise ValueError(f"lock-step (realtime=False) drives the in-process arms only; got devices {mode!r}")
-    arms, sim, virtual, sim_priority = open_arms(service, robot, mode)
+    # The pipeline first, the devices after: building it compiles (or loads from numba's
+    # cache) every kernel the tick calls, holding the interpreter lock for up to seconds on a
+    # fresh checkout. With the virtual devices already running, that starved their threads and
+    # the receivers, and the loop's first tick could find the feedback stale.
     channels = {
         name: TeleopChannel(
             spec,
@@ -150,6 +153,7 @@ def build_runtime(
     providers = build_scale_providers(robot.description, cfg.safety, np.asarray(cfg.home_rad))
     monitor = SafetyMonitor(robot.arm_specs, dt, cfg.safety, scale_providers=providers,
                             dump_dir=safety_log_dir(service))
+    arms, sim, virtual, sim_priority = open_arms(service, robot, mode)
     clock: Clock
     if sim is not None and not realtime:
         clock = SteppedClock(sim)
