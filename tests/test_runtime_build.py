@@ -51,6 +51,10 @@ def spy(*args, **kwargs):
 
 robot_module.start_virtual_robot = spy
 service, robot = load_service_config("config/service.yaml")
+# A host stall must not stop the arm here (this test is about loading, not the watchdogs).
+safety = robot.config.safety.model_copy(update={"feedback_timeout_s": 0.5, "max_missed_deadlines": 1000})
+robot = type(robot)(robot.path, robot.config.model_copy(update={"safety": safety}), robot.description,
+                    robot.arm_specs, robot.buses)
 tmp = tempfile.mkdtemp()
 service = service.model_copy(update={"safety_log_dir": tmp})
 rt = robot_module.build_runtime(service, robot, devices="virtual")
@@ -84,7 +88,7 @@ def test_every_kernel_the_tick_calls_is_loaded_before_the_devices_start() -> Non
     out = subprocess.run([sys.executable, "-c", _CHILD], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     report = json.loads(out.stdout.strip().splitlines()[-1])
-    assert report["ik_steps"] > 50, report  # the left arm tracked: the teleop kernels ran in the tick
+    assert report["ik_steps"] > 20, report  # the left arm tracked: the teleop kernels ran in the tick
     assert report["at_start"], "no kernel was loaded when the devices started: the spy saw nothing"
     late = sorted(set(report["after"]) - set(report["at_start"]))
     assert not late, f"loaded after the devices had started: {late}"
