@@ -128,8 +128,9 @@ def _cache_probe(robot, period_s: float, samples: int = 400) -> dict[str, float]
     one, and again after a busy wait of one control period minus 0.5 ms, i.e. where the next
     tick would call it. The thread never sleeps, so its own scheduling plays no part: what
     the second figure adds is what the host did to the caches in between (on a shared VM,
-    other tenants on the same physical core). On a robot PC with the loop on an isolated
-    core the two should be close; the loop's tick, which runs once a period, pays the second.
+    presumably other tenants of the same physical core). On a robot PC with the loop on an
+    isolated core the two should be close; the loop's tick, which runs once a period, pays the
+    second.
     """
     spec = robot.arm_specs["left"]
     ik = DifferentialIK(robot.description.pinocchio_arm("left"), spec.limits, robot.config.ik)

@@ -108,7 +108,6 @@ from .pose_filter_kernels import (
     _V,
     _VAR_ACC,
     _VAR_ANG_ACC,
-    _Z,
     _fold,
     _gate,
     _R_POS,

@@ -19,6 +19,7 @@ compile the kernels ``PoseFilter`` calls at import, not at the first sample.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 from numba import njit, types
 
