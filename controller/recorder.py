@@ -46,7 +46,7 @@ from drivers import ArmSpec, ConfigModel, JointCommand, JointState
 from drivers.episode import ALOHA_STATE_DIM, Episode
 from drivers.errors import AdaptorError, ConfigError
 from policies.episodes import write_episode
-from policies.keyframes import DimensionType, KeyframeConfig, extract_keyframes
+from policies.keyframes import DimensionType, KeyframeConfig, extract_keyframes, warm_up
 
 from .intent_store import IntentStore, RecordedIntent, StopReason
 
@@ -243,6 +243,7 @@ class IntentRecorder:
         self.simulated = simulated
         self._wall = wall_clock
         self.keyframe_config = self._keyframe_config()
+        warm_up(self.keyframe_config)  # not in the first save, beside the running loop
         self._arm_set = frozenset(self.layout.arms)
         self._lock = threading.Lock()
         self._state = RecorderState.IDLE

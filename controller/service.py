@@ -45,6 +45,7 @@ import zenoh
 from drivers import AdaptorError, ArmLifecycle, ConfigError, JointCommand, JointState, Pose
 from safety import EngagementRefused, ResetRefused, StopCategory
 
+from policies import keyframes
 from policies.intent_replay import IntentReplay
 from policies.policy import Policy
 from policies.server import RemotePolicy
@@ -146,6 +147,7 @@ class RobotService:
         self._drivers_priority = 0  # the drivers' receive threads' (realtime.feedback_threads, at start)
         """What the loop's thread was granted (:func:`controller.realtime.apply`, at its start)."""
         self.prefix = f"adaptor/{self.name}"
+        keyframes.warm_up()  # compiled now, not when the first recording is saved beside the running loop
         self.runtime: RobotRuntime = build_runtime(service, robot, devices=devices)  # type: ignore[arg-type]
         self.loop: ControlLoop = self.runtime.loop
         self.arms = list(robot.arm_specs)

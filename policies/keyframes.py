@@ -62,6 +62,7 @@ __all__ = [
     "forced_keyframes",
     "reconstruct",
     "reconstruction_error",
+    "warm_up",
 ]
 
 DimensionType = Literal["position", "rotation", "gripper"]
@@ -206,6 +207,24 @@ def extract_keyframes(traj: np.ndarray, config: KeyframeConfig, times: np.ndarra
         raise InvalidTrajectory("traj", f"overflows when divided by the per-type scales {config.scales().tolist()}; "
                                 "use larger scales or smaller units")  # fmt: skip
     return _k.min_keyframes(scaled, t, float(config.eta), next_forced.astype(np.int64))
+
+
+def warm_up(config: KeyframeConfig | None = None) -> None:
+    """Compile, or load from numba's cache, the keyframe kernels now, for the argument types
+    :func:`extract_keyframes` and the intent tokenizer pass them.
+
+    A first call compiles them, which holds the interpreter lock in long stretches. The service
+    saves a recording beside its running control loop, and on a fresh checkout that first save
+    cost the loop 7 deadlines in a row (a ``loop_overrun`` protective stop in the first ``make
+    demo``). The service calls this before it starts its devices, and
+    :class:`controller.recorder.IntentRecorder` when it is built (the kernels' argument types do
+    not depend on the config; the default is used when none is given).
+    """
+    config = config or KeyframeConfig()
+    n = 4
+    ramp = np.linspace(0.0, 1.0, n)[:, None] * np.ones((1, config.dims))
+    extract_keyframes(ramp, config, np.arange(n, dtype=np.float64))
+    _k.drop_flattest(np.ascontiguousarray(ramp, dtype=np.float64), 2)
 
 
 def _check_keyframes(keyframes: np.ndarray, n: int) -> np.ndarray:

@@ -92,3 +92,43 @@ def test_every_kernel_the_tick_calls_is_loaded_before_the_devices_start() -> Non
     assert report["at_start"], "no kernel was loaded when the devices started: the spy saw nothing"
     late = sorted(set(report["after"]) - set(report["at_start"]))
     assert not late, f"loaded after the devices had started: {late}"
+
+
+_KEYFRAMES_CHILD = r"""
+import json
+import numpy as np
+from policies import keyframes_kernels as k
+from policies.keyframes import KeyframeConfig, extract_keyframes, warm_up
+from policies.intent_tokens import _reduce
+
+
+def counts():
+    return {name: len(getattr(k, name).overloads) for name in ("min_keyframes", "drop_flattest")}
+
+
+fresh = counts()
+warm_up()
+warmed = counts()
+# What the recorder's save does (a copied float64 trajectory and its times), and the intent
+# tokenizer's reduction of a long keyframe list.
+rng = np.random.default_rng(3)
+traj = np.cumsum(rng.normal(size=(400, 14)), axis=0) * 0.01
+extract_keyframes(traj.copy(), KeyframeConfig(eta=0.02), np.arange(400) * 0.005)
+_reduce(traj[:40], 8)
+print(json.dumps({"fresh": fresh, "warmed": warmed, "used": counts()}))
+"""
+
+
+def test_the_keyframe_kernels_are_loaded_before_a_recording_is_saved() -> None:
+    """The service saves a recording beside its running loop; on a fresh checkout the first
+    save compiled the keyframe kernels there and cost the loop 7 deadlines in a row (a
+    protective stop in the first ``make demo``). ``keyframes.warm_up`` (called by the service
+    before its devices start, and by the recorder) must load them for the very argument types
+    a save and the intent tokenizer use: using them afterwards adds no compiled version."""
+    out = subprocess.run([sys.executable, "-c", _KEYFRAMES_CHILD], cwd=REPO, capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["fresh"] == {"min_keyframes": 0, "drop_flattest": 0}, report
+    assert all(n >= 1 for n in report["warmed"].values()), report
+    assert report["used"] == report["warmed"], report
