@@ -24,10 +24,13 @@ import numpy as np
 
 from drivers.errors import AdaptorError
 
+from .sqlite_wal import enable_wal
+
 __all__ = ["IntentNotFound", "IntentStore", "IntentStoreError", "IntentSummary", "RecordedIntent", "StopReason"]
 
 _SCHEMA_VERSION = 1
-_SCHEMA = """
+_SCHEMA = (
+    """
 CREATE TABLE IF NOT EXISTS intents (
     id               INTEGER PRIMARY KEY AUTOINCREMENT,
     robot            TEXT    NOT NULL,
@@ -50,9 +53,9 @@ CREATE TABLE IF NOT EXISTS intents (
     stop_reason      TEXT    NOT NULL,
     success          INTEGER,           -- 1, 0, or NULL (unknown)
     notes            TEXT    NOT NULL DEFAULT ''
-);
-CREATE INDEX IF NOT EXISTS intents_robot ON intents (robot, id);
-"""
+)""",
+    "CREATE INDEX IF NOT EXISTS intents_robot ON intents (robot, id)",
+)
 _EE_WIDTH = 7  # per arm: position xyz [m] + unit quaternion wxyz
 
 
@@ -248,14 +251,21 @@ class IntentStore:
             self.path, timeout=timeout_s, isolation_level=None, check_same_thread=False
         )
         try:
-            self._db.execute("PRAGMA journal_mode=WAL")
+            enable_wal(self._db, timeout_s)  # another service may be opening the same file
             self._db.execute("PRAGMA synchronous=FULL")  # a committed intent survives power loss
-            version = self._db.execute("PRAGMA user_version").fetchone()[0]
-            if version not in (0, _SCHEMA_VERSION):
-                raise IntentStoreError(f"{self.path}: intent schema version {version}, this code reads "
-                                       f"version {_SCHEMA_VERSION}")  # fmt: skip
-            self._db.executescript(_SCHEMA)
-            self._db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
+            self._db.execute("BEGIN IMMEDIATE")  # one process at a time creates the schema
+            try:
+                version = self._db.execute("PRAGMA user_version").fetchone()[0]
+                if version not in (0, _SCHEMA_VERSION):
+                    raise IntentStoreError(f"{self.path}: intent schema version {version}, this code reads "
+                                           f"version {_SCHEMA_VERSION}")  # fmt: skip
+                for statement in _SCHEMA:
+                    self._db.execute(statement)
+                self._db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
         except BaseException:
             self._db.close()
             self._db = None

@@ -37,6 +37,8 @@ from typing import Any, Protocol
 
 from drivers.errors import AdaptorError
 
+from .sqlite_wal import enable_wal
+
 __all__ = [
     "Attempt",
     "EventKind",
@@ -400,7 +402,7 @@ class TaskQueue:
         conn.row_factory = sqlite3.Row
         try:
             conn.execute(f"PRAGMA busy_timeout = {int(busy_timeout_s * 1000)}")
-            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            mode = enable_wal(conn, busy_timeout_s)  # another service may be opening the same file
             if str(mode).lower() != "wal":
                 raise TaskQueueError(f"{self.path}: SQLite refused WAL mode (got {mode!r}); "
                                      f"put the queue on a local file system")
