@@ -180,14 +180,14 @@ class SafetyMonitor:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Compile/load the look-ahead and braking-path kernels now, for a command's read-only
-        positions and a writable array (numba specialises on both), not in the first tick."""
+        """Compile/load the look-ahead kernel now, for a command's read-only positions and a
+        writable array (numba specialises on both), not in the first tick. (The filters warm
+        up the braking-path kernel themselves.)"""
         for arm, f in self.filters.items():
             frozen = f.q_rad
             frozen.flags.writeable = False
             self._lookahead(arm, f.q_rad, frozen)
-            rest, step = self._lookahead(arm, f.q_rad, f.q_rad)
-            self._braking_samples(arm, f.q_rad, step)
+            self._lookahead(arm, f.q_rad, f.q_rad)
 
     # -- compatibility views ---------------------------------------------------------------
     @property
