@@ -74,7 +74,15 @@ from pydantic import Field, model_validator
 from drivers import ConfigModel, ModelError
 from drivers.description import DESCRIPTIONS, PinocchioArm, RobotDescription
 
-from .geometry_kernels import PAIR_TABLE, closest_approach, condition_number, evaluate_clearances, segment_distance
+from .geometry_kernels import (
+    PAIR_TABLE,
+    closest_approach,
+    condition_number,
+    condition_numbers,
+    evaluate_clearances,
+    motion_clearances,
+    segment_distance,
+)
 
 __all__ = [
     "AllowedContactError",
@@ -392,6 +400,25 @@ class CapsuleModel:
                 out[k, a, : q.shape[0]] = q
         return out
 
+    def pack(self, q_by_arm: dict[str, np.ndarray], out: np.ndarray) -> None:
+        """Write each arm's configuration into its row of ``out`` (A, n_max) [rad]."""
+        for a, name in enumerate(self.arm_names):
+            q = self._check_q(name, q_by_arm[name])
+            out[a, : q.shape[0]] = q
+
+    def motion_clearances(self, q_now: np.ndarray, q_next: np.ndarray, tol_m: float, q_sets: np.ndarray,
+                          points: np.ndarray, clearances: np.ndarray, tcp_xyz: np.ndarray, value: np.ndarray,
+                          pair: np.ndarray, current: np.ndarray) -> bool:  # fmt: skip
+        """:func:`safety.geometry_kernels.motion_clearances` on this model (``q_now``, ``q_next``
+        (A, n_max) from :meth:`pack`; the rest its scratch and outputs)."""
+        ch = self.chains
+        return motion_clearances(
+            ch.placements, ch.offsets, ch.n_joints, ch.tcp, ch.base_xyz, q_now, q_next, self._cap_arm, self._cap_start,
+            self._radius, self._pair_i, self._pair_j, self.pair_arm_a, self.pair_arm_b,
+            0.0 if self.table_z_m is None else self.table_z_m, tol_m, ch.transforms, points, q_sets, clearances,
+            tcp_xyz, value, pair, current,
+        )  # fmt: skip
+
     def clearances_many(self, q_sets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Clearances (K, p) [m] and TCP positions (K, A, 3) [m] of K stacked configurations."""
         ch = self.chains
@@ -554,6 +581,14 @@ class ProximityMonitor:
         self._value = np.empty(self._n_arms)
         self._pair = np.empty(self._n_arms, dtype=np.int64)
         self._current = np.empty(self._n_arms)
+        n_sets = self._n_arms + 2 if self._n_arms > 1 else 2
+        n_max = m.chains.n_max
+        self._q_now = np.zeros((self._n_arms, n_max))
+        self._q_next = np.zeros((self._n_arms, n_max))
+        self._q_sets = np.zeros((n_sets, self._n_arms, n_max))
+        self._rows = np.empty((n_sets, len(m.pairs)))
+        self._tcp_rows = np.empty((n_sets, self._n_arms, 3))
+        self._points = np.empty((self._n_arms, n_max + 2, 3))
         q0 = m.reference_q_by_arm
         self.speed_scale(q0, q0)  # loads the compiled kernels now, not in the first tick
 
@@ -564,6 +599,15 @@ class ProximityMonitor:
         rows = np.stack([self.model.coal_clearances(q) for q in q_sets])
         _, tcp = self.model.clearances_many(self.model.stack(*q_sets))
         return rows, tcp
+
+    def _approach_numba(self, q_now_by_arm: dict[str, np.ndarray], q_next_by_arm: dict[str, np.ndarray]) -> bool:
+        """:func:`motion_clearances` on these configurations: fills the clearance rows and the
+        per-arm approach; False when a clearance is not finite."""
+        m = self.model
+        m.pack(q_now_by_arm, self._q_now)
+        m.pack(q_next_by_arm, self._q_next)
+        return m.motion_clearances(self._q_now, self._q_next, _DECREASE_TOL_M, self._q_sets, self._points, self._rows,
+                                   self._tcp_rows, self._value, self._pair, self._current)  # fmt: skip
 
     def distances(self, q_by_arm: dict[str, np.ndarray]) -> ProximityReport:
         """Clearances at ``q_by_arm`` (arm -> (n,) [rad])."""
@@ -593,17 +637,23 @@ class ProximityMonitor:
         (:func:`proximity_scale`), and ``d <= stop_distance_m`` halts. Moving away is never slowed.
         """
         cfg = self.config
-        sets = [q_now_by_arm]
-        for a in self.arm_names:
-            sets.append({**q_now_by_arm, a: q_next_by_arm[a]})
-        if self._n_arms > 1:
-            sets.append(q_next_by_arm)
-        rows, _ = self._clearances(sets)
-        if not np.isfinite(rows).all():
+        if self.backend == "numba":  # the sets, their clearances and the approach in one compiled call
+            rows = self._rows
+            finite = self._approach_numba(q_now_by_arm, q_next_by_arm)
+        else:
+            sets = [q_now_by_arm]
+            for a in self.arm_names:
+                sets.append({**q_now_by_arm, a: q_next_by_arm[a]})
+            if self._n_arms > 1:
+                sets.append(q_next_by_arm)
+            rows, _ = self._clearances(sets)
+            finite = bool(np.isfinite(rows).all())
+            if finite:
+                closest_approach(rows, self.model.pair_arm_a, self.model.pair_arm_b, self._n_arms, _DECREASE_TOL_M,
+                                 self._value, self._pair, self._current)  # fmt: skip
+        if not finite:
             return {a: ScaleDecision(0.0, True, ScaleReason.HALT_FOR_COLLISION, math.nan, cfg.stop_distance_m,
                                      f"{a}: non-finite joint positions, clearance unknown") for a in self.arm_names}
-        closest_approach(rows, self.model.pair_arm_a, self.model.pair_arm_b, self._n_arms, _DECREASE_TOL_M,
-                         self._value, self._pair, self._current)
         out = {}
         for i, a in enumerate(self.arm_names):
             d = float(self._value[i])
@@ -700,12 +750,15 @@ class SingularityMonitor:
         self.length_m = {a: float(length_m) if length_m is not None else 0.5 * _reach_m(p) for a, p in arms.items()}
         n_max = self.chains.n_max
         self._q = np.zeros(n_max)
+        self._q_next = np.zeros(n_max)
         self._jacobian = np.zeros((6, n_max))
         self._gram = np.zeros((6, 6))
         self._eig = np.zeros(6)
         self._index = {a: i for i, a in enumerate(self.arm_names)}
-        for a, p in arms.items():
-            self.measure(a, 0.5 * (p.model.lowerPositionLimit + p.model.upperPositionLimit))
+        for a, p in arms.items():  # load the kernels now, not in the first tick
+            mid = 0.5 * (p.model.lowerPositionLimit + p.model.upperPositionLimit)
+            self.measure(a, mid)
+            self.speed_scale(a, mid, mid)
 
     def measure(self, arm: str, q: np.ndarray) -> float:
         """kappa at ``q`` (n,) [rad] (``inf`` at an exact singularity)."""
@@ -719,8 +772,14 @@ class SingularityMonitor:
     def speed_scale(self, arm: str, q_now: np.ndarray, q_next: np.ndarray) -> ScaleDecision:
         """Scale for the motion ``q_now`` -> ``q_next`` [rad]: 1 unless kappa grows; then
         ``1 - (kappa_next - lower) / (hard - lower)``, and halt at ``kappa_next >= hard``."""
-        k_now = self.measure(arm, q_now)
-        k_next = self.measure(arm, q_next)
+        i = self._index[arm]
+        ch = self.chains
+        n = int(ch.n_joints[i])
+        self._q[:n] = q_now  # copies: the kernel gets one array type, whatever the caller's
+        self._q_next[:n] = q_next
+        k_now, k_next = condition_numbers(ch.placements, ch.offsets[i], n, ch.tcp[i], self._q[:n], self._q_next[:n],
+                                          self.length_m[arm], ch.transforms, self._jacobian[:, :n], self._gram,
+                                          self._eig)  # fmt: skip
         if math.isnan(k_next) or math.isnan(k_now):
             return ScaleDecision(0.0, True, ScaleReason.HALT_FOR_SINGULARITY, math.nan, self.hard,
                                  f"{arm}: non-finite joint positions, condition number unknown")
@@ -797,6 +856,12 @@ class WorkspaceBox:
         """``p`` (3,) [m] inside or on the box."""
         return self.outside_m(p) == 0.0
 
+    @staticmethod
+    def leaves(out_now_m: float, out_m: float) -> bool:
+        """Whether a point ``out_m`` outside the box is out, and further out than the TCP now
+        (``out_now_m``) [m]: what :meth:`decide` halts. Moving back towards the box is allowed."""
+        return out_m > 0.0 and out_m > out_now_m + _DECREASE_TOL_M
+
     def decide(self, p_now: np.ndarray, p_next: np.ndarray, p_step: np.ndarray | None = None) -> ScaleDecision:
         """Halt when the next TCP ``p_next`` is outside and further out than ``p_now`` ([m]);
         moving within the box or back towards it is allowed.
@@ -821,7 +886,7 @@ class WorkspaceBox:
         if not (math.isfinite(out_now) and math.isfinite(out_next) and math.isfinite(out_step)):
             return ScaleDecision(0.0, True, ScaleReason.HALT_FOR_WORKSPACE, math.nan, 0.0, "non-finite TCP position")
         for out, p, what in ((out_next, p_next, "would leave the workspace"), (out_step, p_step, "would step or brake out of the workspace")):
-            if out > 0.0 and out > out_now + _DECREASE_TOL_M:
+            if self.leaves(out_now, out):
                 return ScaleDecision(
                     0.0, True, ScaleReason.HALT_FOR_WORKSPACE, out, 0.0,
                     f"TCP {what} by {out * 1e3:.2f} mm (now {out_now * 1e3:.2f} mm out) "

@@ -28,6 +28,10 @@ __all__ = [
     "evaluate_clearances",
     "condition_number",
     "closest_approach",
+    "workspace_points",
+    "workspace_path_points",
+    "motion_clearances",
+    "condition_numbers",
 ]
 
 PAIR_TABLE = -1
@@ -290,3 +294,102 @@ def closest_approach(clearances, pair_arm_a, pair_arm_b, n_arms, tol, value, pai
             if d1 < d0 - tol and d1 < value[a]:
                 value[a] = d1
                 pair[a] = p
+
+
+@njit(cache=True)
+def _tcp_point(placements, offset, n, tcp, q, transforms, out):
+    """The TCP position of one arm at ``q`` into ``out`` (3,), world frame [m]."""
+    _chain_fk(placements, offset, n, q, transforms)
+    T = transforms[n]
+    for k in range(3):
+        out[k] = T[k, 0] * tcp[0, 3] + T[k, 1] * tcp[1, 3] + T[k, 2] * tcp[2, 3] + T[k, 3]
+
+
+@njit(cache=True)
+def _outside_box(p, lo, hi):
+    """Distance of ``p`` (3,) from the box ``lo .. hi`` [m]: 0 inside, ``nan`` when not finite."""
+    total = 0.0
+    for k in range(3):
+        v = p[k]
+        if not np.isfinite(v):
+            return np.nan
+        e = max(lo[k] - v, v - hi[k], 0.0)
+        total += e * e
+    return np.sqrt(total)
+
+
+@njit(cache=True)
+def workspace_points(placements, offset, n, tcp, q_now, q_next, q_step, lo, hi, transforms, tcp_xyz, outside):
+    """One arm's workspace check in one call: the TCP at ``q_now``, ``q_next`` (the rest point)
+    and ``q_step`` (after this tick's step) into ``tcp_xyz`` rows 0-2 [m], and how far each lies
+    outside the box ``lo .. hi`` into ``outside`` (3,) [m] (0 inside, ``nan`` when not finite:
+    ``WorkspaceBox.outside_m``'s arithmetic).
+
+    Returns ``(margin_m, travel_rad)``: the TCP's distance at ``q_now`` from the nearest face
+    inside the box (0 on or outside; ``WorkspaceBox.inside_margin_m``), and the joints' travel
+    ``sum |q_next - q_now|`` [rad].
+    """
+    _tcp_point(placements, offset, n, tcp, q_now, transforms, tcp_xyz[0])
+    _tcp_point(placements, offset, n, tcp, q_next, transforms, tcp_xyz[1])
+    _tcp_point(placements, offset, n, tcp, q_step, transforms, tcp_xyz[2])
+    for k in range(3):
+        outside[k] = _outside_box(tcp_xyz[k], lo, hi)
+    margin = np.inf
+    for k in range(3):  # Python's min(margin, v - lo, hi - v), comparison for comparison
+        v = tcp_xyz[0, k]
+        if v - lo[k] < margin:
+            margin = v - lo[k]
+        if hi[k] - v < margin:
+            margin = hi[k] - v
+    margin = max(margin, 0.0) if np.isfinite(margin) else 0.0
+    travel = 0.0
+    for i in range(n):
+        travel += abs(q_next[i] - q_now[i])
+    return margin, travel
+
+
+@njit(cache=True)
+def workspace_path_points(placements, offset, n, tcp, q_rows, lo, hi, transforms, tcp_xyz, outside):
+    """The TCP at each of the configurations ``q_rows`` (k, n) into ``tcp_xyz`` rows 0..k-1 [m],
+    and how far each lies outside the box into ``outside[:k]`` [m] (``nan``: not finite)."""
+    for r in range(q_rows.shape[0]):
+        _tcp_point(placements, offset, n, tcp, q_rows[r], transforms, tcp_xyz[r])
+        outside[r] = _outside_box(tcp_xyz[r], lo, hi)
+
+
+@njit(cache=True)
+def motion_clearances(
+    placements, offsets, n_joints, tcp, base_xyz, q_now, q_next, cap_arm, cap_start, radius, pair_i, pair_j,
+    pair_arm_a, pair_arm_b, table_z, tol, transforms, points, q_sets, clearances, tcp_xyz, value, pair, current,
+):
+    """The proximity check's one call: the configuration sets :func:`closest_approach` reads
+    (every arm now; each arm moved alone; with several arms, all moved) built from ``q_now``
+    and ``q_next`` (A, n_max) [rad] into ``q_sets`` (A + 2, A, n_max; A + 1 rows with one arm),
+    their clearances (K, p) and TCPs (K, A, 3) (:func:`evaluate_clearances`), then the closest
+    approach per arm (:func:`closest_approach`).
+
+    Returns False (and leaves the approach outputs unset) when a clearance is not finite.
+    """
+    n_arms = q_now.shape[0]
+    k_sets = q_sets.shape[0]
+    for k in range(k_sets):
+        for a in range(n_arms):
+            moved = k == 1 + a or (n_arms > 1 and k == n_arms + 1)
+            for j in range(q_now.shape[1]):
+                q_sets[k, a, j] = q_next[a, j] if moved else q_now[a, j]
+    evaluate_clearances(placements, offsets, n_joints, tcp, base_xyz, q_sets, cap_arm, cap_start, radius, pair_i,
+                        pair_j, table_z, transforms, points, clearances, tcp_xyz)  # fmt: skip
+    for k in range(k_sets):
+        for p in range(clearances.shape[1]):
+            if not np.isfinite(clearances[k, p]):
+                return False
+    closest_approach(clearances, pair_arm_a, pair_arm_b, n_arms, tol, value, pair, current)
+    return True
+
+
+@njit(cache=True)
+def condition_numbers(placements, offset, n, tcp, q_now, q_next, length_m, transforms, jacobian, gram, eig):
+    """:func:`condition_number` at ``q_now`` and at ``q_next`` in one call: ``(kappa_now, kappa_next)``."""
+    k_now = condition_number(placements, offset, n, tcp, q_now, length_m, transforms, jacobian, gram, eig)
+    k_next = condition_number(placements, offset, n, tcp, q_next, length_m, transforms, jacobian, gram, eig)
+    return k_now, k_next

@@ -7,26 +7,29 @@ numbers behind it. :func:`build_scale_providers` makes the set a robot's config 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import math
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
-import pinocchio as pin
 
 from drivers.description import PinocchioArm, RobotDescription
 
 from .config import SafetyConfig
 from .events import SafetyEventKind
-from .geometry import ProximityConfig, ProximityMonitor, ScaleDecision, SingularityMonitor, WorkspaceBox
+from .geometry import (
+    ProximityConfig,
+    ProximityMonitor,
+    ScaleDecision,
+    ScaleReason,
+    SingularityMonitor,
+    WorkspaceBox,
+    _Chains,
+)
+from .geometry_kernels import workspace_path_points, workspace_points
 
 __all__ = ["ProximityScale", "SingularityScale", "WorkspaceScale", "build_scale_providers"]
 
 Scales = dict[str, tuple[float, SafetyEventKind, float, float, str]]
-
-
-def _writable(q_by_arm: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Fresh float64 copies: commands hold read-only arrays, which numba treats as another
-    argument type and would compile anew inside a control tick."""
-    return {arm: np.array(q, dtype=np.float64) for arm, q in q_by_arm.items()}
 
 
 def _out(decisions: Mapping[str, ScaleDecision], kind: SafetyEventKind) -> Scales:
@@ -49,7 +52,7 @@ class SingularityScale:
         self.cartesian_only = cartesian_only
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
-        q_now, q_next = _writable(q_now), _writable(q_next)
+        # measure() copies each configuration into its own scratch: read-only arrays are fine.
         return _out({arm: self.monitor.speed_scale(arm, q_now[arm], q) for arm, q in q_next.items()},
                     SafetyEventKind.SINGULARITY)  # fmt: skip
 
@@ -61,16 +64,22 @@ class ProximityScale:
         self.monitor = monitor
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
-        # Arms that hold (no request) stay where they are.
-        q_now = _writable(q_now)
-        nxt = _writable({arm: q_next.get(arm, q) for arm, q in q_now.items()})
+        # Arms that hold (no request) stay where they are. (CapsuleModel.stack copies every
+        # configuration into one float64 array: read-only arrays are fine.)
+        nxt = {arm: q_next.get(arm, q) for arm, q in q_now.items()}
         decisions = self.monitor.speed_scale(q_now, nxt)
         return _out({arm: d for arm, d in decisions.items() if arm in q_next}, SafetyEventKind.PROXIMITY)
 
 
 class WorkspaceScale:
     """Halts a TCP about to leave (or go further out of) its arm's box: its rest point, this
-    tick's step, or (near a wall) a point on the way braking from the step takes."""
+    tick's step, or (near a wall) a point on the way braking from the step takes.
+
+    The TCP positions and their distances from the box come from one compiled call per arm
+    (:func:`safety.geometry_kernels.workspace_points`), and :meth:`WorkspaceBox.decide` runs only
+    when one of them leaves: with Pinocchio's forward kinematics and the box's Python arithmetic
+    per point, this check was ~8 us warm and ~130 us with cold caches (every tick of a busy host).
+    """
 
     uses_step = True
     """:meth:`scales` also gets each arm's configuration after this tick's step (``q_step``)
@@ -78,14 +87,33 @@ class WorkspaceScale:
 
     def __init__(self, description: RobotDescription, boxes: Mapping[str, WorkspaceBox]) -> None:
         self.boxes = dict(boxes)
-        self._arms = {arm: description.pinocchio_arm(arm) for arm in self.boxes}
-        self._data = {arm: p.model.createData() for arm, p in self._arms.items()}
-        self._reach_m = {arm: _reach_bound_m(p) for arm, p in self._arms.items()}
+        arms = {arm: description.pinocchio_arm(arm) for arm in self.boxes}
+        self._reach_m = {arm: _reach_bound_m(p) for arm, p in arms.items()}
+        self._chains = _Chains(arms)
+        ch = self._chains
+        self._index = {arm: i for i, arm in enumerate(ch.names)}
+        self._tcp_xyz = np.zeros((3, 3))
+        self._outside = np.zeros(3)
+        self._path_xyz = np.zeros((_MAX_PATH_ROWS, 3))
+        self._path_outside = np.zeros(_MAX_PATH_ROWS)
+        for arm, i in self._index.items():  # load the kernels now, not in the first tick
+            q = np.zeros(int(ch.n_joints[i]))
+            self._points(arm, q, q, q)
+            self._path(arm, np.zeros((1, q.shape[0])))
 
-    def _tcp(self, arm: str, q: np.ndarray) -> np.ndarray:
-        p, data = self._arms[arm], self._data[arm]
-        pin.forwardKinematics(p.model, data, q)
-        return pin.updateFramePlacement(p.model, data, p.tcp_frame_id).translation.copy()
+    def _points(self, arm: str, q_now: np.ndarray, q_next: np.ndarray, q_step: np.ndarray) -> tuple[float, float]:
+        ch, i, box = self._chains, self._index[arm], self.boxes[arm]
+        return workspace_points(ch.placements, ch.offsets[i], ch.n_joints[i], ch.tcp[i], q_now, q_next, q_step,
+                                box.min_xyz_m, box.max_xyz_m, ch.transforms, self._tcp_xyz, self._outside)  # fmt: skip
+
+    def _path(self, arm: str, q_rows: np.ndarray) -> int:
+        ch, i, box = self._chains, self._index[arm], self.boxes[arm]
+        k = q_rows.shape[0]
+        if k > self._path_outside.shape[0]:
+            self._path_xyz, self._path_outside = np.zeros((k, 3)), np.zeros(k)
+        workspace_path_points(ch.placements, ch.offsets[i], ch.n_joints[i], ch.tcp[i], q_rows, box.min_xyz_m,
+                              box.max_xyz_m, ch.transforms, self._path_xyz, self._path_outside)  # fmt: skip
+        return k
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray],
                q_step: Mapping[str, np.ndarray] | None = None,
@@ -94,31 +122,47 @@ class WorkspaceScale:
         for arm, box in self.boxes.items():
             if arm not in q_next:
                 continue
-            p_now, p_next = self._tcp(arm, q_now[arm]), self._tcp(arm, q_next[arm])
-            decision = box.decide(p_now, p_next, None if q_step is None else self._tcp(arm, q_step[arm]))
+            step = q_next[arm] if q_step is None else q_step[arm]  # no step given: the rest point's test
+            margin_m, travel_rad = self._points(arm, q_now[arm], q_next[arm], step)
+            out_now, out_next, out_step = self._outside.tolist()
+            if not _stays(out_now, (out_next, out_step)):
+                xyz = self._tcp_xyz
+                out[arm] = box.decide(xyz[0].copy(), xyz[1].copy(), None if q_step is None else xyz[2].copy())
+                continue
             # Each joint stops at its own time, so the TCP's path to the rest point can bulge
             # past both ends (3 mm past a PIPER's wall). A joint turning by dq moves the TCP at
             # most reach * dq: only closer to a wall than the reach bound times the joints'
-            # travel to rest (with a margin: the lookahead's rest is the closed form, the path
-            # the filter's own braking) is the path sampled (up to six forward kinematics).
-            if (not decision.halt and braking_path is not None
-                    and box.inside_margin_m(p_now) <= self._reach_m[arm] * _travel_rad(q_now[arm], q_next[arm])
-                    + _PATH_MARGIN_M):
+            # travel to rest (with half again as margin: a joint still accelerating against its
+            # motion can turn back before it rests; and the lookahead's rest is the closed
+            # form, the path the filter's own braking) is the path sampled.
+            if braking_path is not None and margin_m <= self._reach_m[arm] * 1.5 * travel_rad + _PATH_MARGIN_M:
                 path = braking_path(arm)
                 if len(path):  # empty: the step leaves the arm at rest
-                    decision = box.decide(p_now, p_next, np.array([self._tcp(arm, q) for q in path]))
-            out[arm] = decision
+                    k = self._path(arm, path)
+                    if not _stays(out_now, self._path_outside[:k].tolist()):
+                        xyz = self._tcp_xyz
+                        out[arm] = box.decide(xyz[0].copy(), xyz[1].copy(), self._path_xyz[:k].copy())
+                        continue
+            out[arm] = ScaleDecision(1.0, False, ScaleReason.NONE, out_next, 0.0)  # what decide returns then
         return _out(out, SafetyEventKind.WORKSPACE)
 
 
+def _stays(out_now_m: float, outs_m: Sequence[float]) -> bool:
+    """Whether :meth:`WorkspaceBox.decide` lets these points pass: every distance outside the
+    box is finite and none leaves (:meth:`WorkspaceBox.leaves`) [m]."""
+    if not math.isfinite(out_now_m):
+        return False
+    for out_m in outs_m:
+        if not math.isfinite(out_m) or WorkspaceBox.leaves(out_now_m, out_m):
+            return False
+    return True
+
+
+_MAX_PATH_ROWS = 8
+"""Rows of the braking-path buffers to start with (the monitor samples six; more grow them)."""
+
 _PATH_MARGIN_M = 0.01
 """Added to the bound on how far the TCP can go before the braking path is sampled [m]."""
-
-
-def _travel_rad(q_now: np.ndarray, q_rest: np.ndarray) -> float:
-    """The joints' travel to the rest point [rad], with half again as margin (a joint still
-    accelerating against its motion can turn back before it rests)."""
-    return 1.5 * float(np.abs(q_rest - q_now).sum())
 
 
 def _reach_bound_m(arm: PinocchioArm) -> float:

@@ -451,3 +451,46 @@ def test_an_empty_braking_path_at_a_wall_is_judged_without_it(robots):
     check = WorkspaceScale(loaded.description, {"left": WorkspaceBox((-1.0, -1.0, -1.0), (1.0, 1.0, z + 0.001))})
     found = check.scales({"left": q}, {"left": q}, {"left": q}, braking_path=lambda a: np.empty((0, 6)))
     assert found["left"][0] == 1.0  # at rest 1 mm under the wall: free
+
+
+def test_the_workspace_check_decides_as_pinocchio_and_the_box_do(robots):
+    """The compiled workspace check (TCPs and box distances in one call per arm) against the
+    check it replaced: Pinocchio's forward kinematics, then ``WorkspaceBox.decide`` on the step,
+    and near a wall on the braking path. Walls are drawn around the TCP, so most cases halt
+    (stepping out, resting out, braking out) and many pass (inside, or out and moving back)."""
+    import pinocchio as pin
+
+    from safety.geometry import WorkspaceBox
+    from safety.scales import WorkspaceScale
+
+    loaded = robots["piper"]
+    arm = loaded.description.pinocchio_arm("left")
+    data = arm.model.createData()
+
+    def tcp(q):
+        pin.forwardKinematics(arm.model, data, q)
+        return pin.updateFramePlacement(arm.model, data, arm.tcp_frame_id).translation.copy()
+
+    rng = np.random.default_rng(7)
+    home = np.asarray(loaded.config.home_rad[:6], dtype=float)
+    halts = paths = 0
+    for case in range(400):
+        q_now = home + rng.normal(0.0, 0.3, 6)
+        q_next = q_now + rng.normal(0.0, 0.04, 6)
+        q_step = q_now + 0.3 * (q_next - q_now) + rng.normal(0.0, 0.002, 6)
+        path = np.linspace(q_step, q_next, 6) + rng.normal(0.0, 0.01, (6, 6))
+        p_now = tcp(q_now)
+        lo = p_now - rng.uniform(-0.01, 0.04, 3) if case % 2 else p_now - 0.3  # odd: TCP now out at times
+        box = WorkspaceBox(lo, np.maximum(lo + 0.005, p_now + rng.uniform(-0.01, 0.03, 3)))
+        check = WorkspaceScale(loaded.description, {"left": box})
+        got = check.scales({"left": q_now}, {"left": q_next}, {"left": q_step}, braking_path=lambda a: path)["left"]
+        want = box.decide(p_now, tcp(q_next), tcp(q_step))
+        near = box.inside_margin_m(p_now) <= check._reach_m["left"] * 1.5 * np.abs(q_next - q_now).sum() + 0.01
+        if not want.halt and near:
+            paths += 1
+            want = box.decide(p_now, tcp(q_next), np.array([tcp(q) for q in path]))
+        assert got[0] == want.scale, (case, got, want)
+        assert got[2] == pytest.approx(want.value, abs=1e-12), (case, got, want)
+        assert got[4] == want.detail or want.scale == 0.0, (case, got, want)
+        halts += want.halt
+    assert 50 < halts < 350 and paths > 50, (halts, paths)  # both outcomes, and the path, well covered
