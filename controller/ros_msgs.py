@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -312,15 +313,57 @@ def decode_pose_stamped(payload: bytes | bytearray | memoryview,
         MessageError: not bytes, not a PoseStamped, non-finite numbers, ``nanosec >= 1e9``, a
             quaternion off unit length by more than ``quat_norm_tol``.
     """
-    msg = _deserialize(payload, POSE_STAMPED)
-    stamp_s = _stamp_s(POSE_STAMPED, msg.header)
-    pos, ori = msg.pose.position, msg.pose.orientation
-    position = (pos.x, pos.y, pos.z)
+    fields = _pose_stamped_fields(payload)
+    if fields is None:  # not the plain layout: rosbags decides (and names what is wrong)
+        msg = _deserialize(payload, POSE_STAMPED)
+        pos, ori = msg.pose.position, msg.pose.orientation
+        stamp = msg.header.stamp
+        fields = (stamp.sec, stamp.nanosec, msg.header.frame_id, (pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w))
+    sec, nanosec, frame_id, (px, py, pz, qx, qy, qz, qw) = fields
+    if nanosec >= _NS_PER_S:
+        raise MessageError(POSE_STAMPED, f"header.stamp.nanosec must be below 1e9, got {nanosec}")
+    position = (px, py, pz)
     if not all(math.isfinite(v) for v in position):
         raise MessageError(POSE_STAMPED, f"position must be finite, got {position}")
-    norm = _check_quaternion(POSE_STAMPED, (ori.x, ori.y, ori.z, ori.w), quat_norm_tol)
-    quat_wxyz = np.array((ori.w, ori.x, ori.y, ori.z)) / norm
-    return StampedPose(Pose(np.array(position), quat_wxyz, stamp_s), msg.header.frame_id)
+    norm = _check_quaternion(POSE_STAMPED, (qx, qy, qz, qw), quat_norm_tol)
+    quat_wxyz = np.array((qw, qx, qy, qz)) / norm
+    return StampedPose(Pose(np.array(position), quat_wxyz, sec + nanosec * 1e-9), frame_id)
+
+
+_POSE_HEAD = {0: struct.Struct(">iII"), 1: struct.Struct("<iII")}  # stamp sec, nanosec; frame_id's length
+_POSE_BODY = {0: struct.Struct(">7d"), 1: struct.Struct("<7d")}  # position xyz, orientation xyzw
+
+
+def _pose_stamped_fields(payload: object) -> tuple[int, int, str, tuple[float, ...]] | None:
+    """``(sec, nanosec, frame_id, (x, y, z, qx, qy, qz, qw))`` of a PoseStamped in CDR, read with
+    two ``struct`` calls; ``None`` for anything else, to be left to rosbags.
+
+    rosbags' generated decoder costs ~15 us per pose warm and ~115 us when the caches are cold,
+    as they are in every control tick of a busy host; the pose is decoded inside the tick,
+    between zenoh's queue and the first frame out. This reads the same layout (XCDR1, either
+    byte order: the header's stamp and frame_id, then the pose aligned to 8 bytes) and accepts
+    exactly what rosbags accepts, byte for byte (a NUL-terminated UTF-8 frame_id of at least
+    the NUL, at most 3 trailing bytes); ``tests/test_ros_msgs.py`` holds it to rosbags on valid,
+    truncated, corrupted and random payloads.
+    """
+    if type(payload) is not bytes and type(payload) is not bytearray:
+        return None
+    n = len(payload)
+    if n < 16 or payload[0] != 0 or payload[1] not in (0, 1):
+        return None
+    order = payload[1]
+    sec, nanosec, size = _POSE_HEAD[order].unpack_from(payload, 4)
+    end = 16 + size  # the body starts at 4; the string's bytes at body offset 12
+    if size < 1 or end > n or payload[end - 1] != 0:
+        return None
+    try:
+        frame_id = payload[16 : end - 1].decode()
+    except UnicodeDecodeError:
+        return None
+    body = (end - 4 + 7) & -8  # body offset of the pose
+    if body + 56 + 4 > n or body + 56 + 4 + 3 < n:
+        return None
+    return sec, nanosec, frame_id, _POSE_BODY[order].unpack_from(payload, body + 4)
 
 
 # -- Joy --------------------------------------------------------------------------------------

@@ -175,6 +175,51 @@ class TestPoseStamped:
             encode_pose_stamped(Pose([0, 0, 0], [1, 0, 0, 0]), frame_id=3)  # type: ignore[arg-type]
 
 
+    def test_the_struct_decoder_accepts_and_reads_exactly_what_rosbags_does(self, monkeypatch):
+        """``decode_pose_stamped`` reads the plain layout with ``struct`` and leaves the rest to
+        rosbags: on valid payloads (frame_ids of every length mod 8, UTF-8, both byte orders, 0-8
+        trailing bytes), every truncation, bytes changed anywhere and random bytes, its result
+        (the values, bit for bit, or a MessageError) must be the one rosbags alone gives."""
+        rng = random.Random(99)
+        valid = []
+        for k in range(18):
+            for little in (True, False):
+                frame = "".join(rng.choice("abcxyz_/0") for _ in range(k)) if k < 16 else ("wörld", "🤖 arm")[k - 16]
+                quat = _quat_wxyz(np.random.default_rng(k))
+                raw = _raw_pose(xyz=tuple(rng.uniform(-2, 2) for _ in range(3)), xyzw=tuple(quat[[1, 2, 3, 0]]),
+                                sec=rng.randrange(-2**31, 2**31), nanosec=rng.randrange(10**9), frame_id=frame,
+                                little_endian=little)  # fmt: skip
+                assert ros_msgs._pose_stamped_fields(raw) is not None  # the struct path reads it
+                valid += [raw + bytes(t) for t in range(9)]
+        bad_utf8 = bytearray(_raw_pose(frame_id="abcd"))
+        bad_utf8[16:18] = b"\xff\xfe"
+        payloads = list(valid) + [bytes(bad_utf8)]
+        for raw in valid[::9]:
+            payloads += [raw[:n] for n in range(len(raw))]
+            for _ in range(60):
+                changed = bytearray(raw)
+                for _ in range(rng.randint(1, 3)):
+                    changed[rng.randrange(len(changed))] = rng.choice((0, 1, 255, rng.randrange(256)))
+                payloads.append(bytes(changed))
+        payloads += [bytes(rng.randrange(256) for _ in range(rng.randrange(90))) for _ in range(300)]
+
+        def outcome(payload):
+            try:
+                d = decode_pose_stamped(payload)
+            except MessageError as err:
+                return "error", str(err)
+            return d.pose.position_m.tobytes(), d.pose.quat_wxyz.tobytes(), d.pose.stamp_s, d.frame_id
+
+        fast = [outcome(p) for p in payloads]
+        monkeypatch.setattr(ros_msgs, "_pose_stamped_fields", lambda payload: None)
+        slow = [outcome(p) for p in payloads]
+        accepted = 0
+        for payload, a, b in zip(payloads, fast, slow):
+            assert a == b, payload.hex()
+            accepted += a[0] != "error"
+        assert len(valid) <= accepted < len(payloads) - 1000  # both outcomes well covered
+
+
 # ------------------------------------------------------------------------------- Joy
 class TestJoy:
     def test_bytes_equal_rosbags(self):
