@@ -126,18 +126,23 @@ def test_after_reaching_out_of_range_the_arm_follows_the_hand_back(make_rig, rob
     workspace wall, 29 cm from the hand (this test fails without the robot file's bound).
     The Realman did the same in lock-step; in real time it then sometimes crept, its smoother
     and the monitor's jerk filter undoing each other every tick (fixed; the mechanism's own
-    test is in tests/test_smoothing.py)."""
+    test is in tests/test_smoothing.py).
+
+    The hand is still for 0.3 s before it goes: the clutch captures the hand at its first
+    filtered pose, and a hand already moving at 0.5 m/s then is ~5 mm on (the Realman came
+    back 4-6 mm short of home when the hand left at once: the clutch offset, not the arm)."""
     rig = make_rig(robot)
     p, quat = rig.home_tcp("left")
     x = np.array([1.0, 0.0, 0.0])
 
     def out_and_back(t: float) -> tuple[np.ndarray, np.ndarray]:
-        s = 0.5 * min(t, 2.0) - 0.5 * min(max(t - 3.0, 0.0), 2.0)  # out 2 s, hold 1 s, back 2 s
+        t -= 0.3  # still, then out 2 s, hold 1 s, back 2 s
+        s = 0.5 * min(max(t, 0.0), 2.0) - 0.5 * min(max(t - 3.0, 0.0), 2.0)
         return p + s * x, quat
 
     rig.engage({"left": out_and_back})
-    rig.wait(5.0)
-    assert rig.wait_until(lambda: np.linalg.norm(rig.tcp("left", rig.physics_q("left")) - p) < 0.01, 4.0), (
+    rig.wait(5.3)
+    assert rig.wait_until(lambda: np.linalg.norm(rig.tcp("left", rig.physics_q("left")) - p) < 0.001, 4.0), (
         f"TCP {np.round(rig.tcp('left', rig.physics_q('left')) - p, 3)} m from the hand; q {np.round(rig.physics_q('left'), 3)}, "
         f"IK {np.round(rig.runtime.channels['left'].q_target, 3)}, events "
         f"{sorted({e.kind.value for e in rig.runtime.monitor.events})}")
