@@ -86,6 +86,7 @@ from .geometry_kernels import (
 
 __all__ = [
     "AllowedContactError",
+    "ArmChains",
     "DEFAULT_RADIUS_M",
     "DEFAULT_SINGULARITY_THRESHOLDS",
     "LinkCapsule",
@@ -230,7 +231,7 @@ class CapsulePair:
     kind: PairKind
 
 
-class _Chains:
+class ArmChains:
     """The arms' kinematics as arrays for the kernels (layout in ``geometry_kernels.py``)."""
 
     def __init__(self, arms: dict[str, PinocchioArm]) -> None:
@@ -316,7 +317,7 @@ class CapsuleModel:
         self.description = description
         self.arm_names = tuple(description.arms)
         self.pin_arms = {a: description.pinocchio_arm(a) for a in self.arm_names}
-        self.chains = _Chains(self.pin_arms)
+        self.chains = ArmChains(self.pin_arms)
         self.table_z_m = table_z_m
         self.capsules: tuple[LinkCapsule, ...] = tuple(
             c
@@ -746,7 +747,7 @@ class SingularityMonitor:
         if not 1.0 <= self.lower < self.hard:
             raise ValueError(f"expected 1 <= lower < hard, got lower {self.lower}, hard {self.hard}")
         self.arm_names = tuple(arms)
-        self.chains = _Chains(arms)
+        self.chains = ArmChains(arms)
         self.length_m = {a: float(length_m) if length_m is not None else 0.5 * _reach_m(p) for a, p in arms.items()}
         n_max = self.chains.n_max
         self._q = np.zeros(n_max)

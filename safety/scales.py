@@ -17,13 +17,13 @@ from drivers.description import PinocchioArm, RobotDescription
 from .config import SafetyConfig
 from .events import SafetyEventKind
 from .geometry import (
+    ArmChains,
     ProximityConfig,
     ProximityMonitor,
     ScaleDecision,
     ScaleReason,
     SingularityMonitor,
     WorkspaceBox,
-    _Chains,
 )
 from .geometry_kernels import workspace_path_points, workspace_points
 
@@ -89,7 +89,7 @@ class WorkspaceScale:
         self.boxes = dict(boxes)
         arms = {arm: description.pinocchio_arm(arm) for arm in self.boxes}
         self._reach_m = {arm: _reach_bound_m(p) for arm, p in arms.items()}
-        self._chains = _Chains(arms)
+        self._chains = ArmChains(arms)
         ch = self._chains
         self._index = {arm: i for i, arm in enumerate(ch.names)}
         self._tcp_xyz = np.zeros((3, 3))
