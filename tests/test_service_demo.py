@@ -6,6 +6,8 @@ arm did (read back from the service's joint_states) and what the service's files
 
 from __future__ import annotations
 
+import json
+import os
 import threading
 from pathlib import Path
 
@@ -39,13 +41,53 @@ def _service_file(tmp_path: Path) -> Path:
     return path
 
 
-def test_the_demo_runs_teleop_record_queue_and_assist_through_adaptor_serve(tmp_path):
+_IMPORT_AUDIT = r"""
+import atexit, json, os, sys, threading
+if "serve" in sys.argv and os.environ.get("ADAPTOR_TEST_IMPORT_AUDIT"):
+    _loop = []
+    _late = []
+    _start = threading.Thread.start
+
+    def _spy_start(self, *args, **kwargs):
+        if self.name.startswith("adaptor-loop-") and not _loop:
+            _loop.append(self)
+        return _start(self, *args, **kwargs)
+
+    def _hook(event, args):
+        if event == "import" and _loop and _loop[0].is_alive() and args[0] not in sys.modules:
+            _late.append([args[0], threading.current_thread().name])
+
+    def _dump():
+        with open(os.environ["ADAPTOR_TEST_IMPORT_AUDIT"], "w") as f:
+            json.dump({"loop_started": bool(_loop), "imports": _late}, f)
+
+    threading.Thread.start = _spy_start
+    sys.addaudithook(_hook)
+    atexit.register(_dump)
+"""
+"""``sitecustomize`` for the ``adaptor serve`` process: the modules first imported while its
+control loop's thread is alive. An import holds the interpreter for as long as the module takes
+to load (torch ~0.2 s, h5py tens of ms), in whichever thread triggers it, and the loop waits
+meanwhile: one lazy import in a command or status thread can be a watchdog stop."""
+
+
+def test_the_demo_runs_teleop_record_queue_and_assist_through_adaptor_serve(tmp_path, monkeypatch):
     path = _service_file(tmp_path)
     _, robot = load_service_config(path)
     work = tmp_path / "demo"
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(_IMPORT_AUDIT)
+    audit = tmp_path / "imports.json"
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(hook), os.environ.get("PYTHONPATH")])))
+    monkeypatch.setenv("ADAPTOR_TEST_IMPORT_AUDIT", str(audit))
     r = run_service_demo(path, robot, side_m=0.06, square_s=4.0, work_dir=work)
     text = format_service_report(r)
     assert r.ok, text + "\n" + r.log_tail
+    # Nothing was imported while the loop ran: teleop, recording (keyframes, HDF5), the queue,
+    # ASSIST, status and shutdown all use what the service loaded before its loop started.
+    late = json.loads(audit.read_text())
+    assert late["loop_started"] and late["imports"] == [], late
     # teleop: the TCP traced the square the hand drew. A host stall of tens of ms (the loop's
     # missed deadlines) lets the hand run ahead and the arm cut the next corner: 18-71 missed
     # deadlines gave 13-25 mm at the worst sample but 3.5-9.8 mm p95 (the README demo: 3.2 / 5.2).
