@@ -102,6 +102,9 @@ class WorkspaceScale:
             self._path(arm, np.zeros((1, q.shape[0])))
 
     def _points(self, arm: str, q_now: np.ndarray, q_next: np.ndarray, q_step: np.ndarray) -> tuple[float, float]:
+        # The configurations go to the kernel as they are, as the monitor makes them: writable
+        # float64 arrays, the type the constructor loaded. Another type (a read-only array, an
+        # int array) works too, but compiles a specialisation of its own at its first call.
         ch, i, box = self._chains, self._index[arm], self.boxes[arm]
         return workspace_points(ch.placements, ch.offsets[i], ch.n_joints[i], ch.tcp[i], q_now, q_next, q_step,
                                 box.min_xyz_m, box.max_xyz_m, ch.transforms, self._tcp_xyz, self._outside)  # fmt: skip
