@@ -71,16 +71,23 @@ to load (torch ~0.2 s, h5py tens of ms), in whichever thread triggers it, and th
 meanwhile: one lazy import in a command or status thread can be a watchdog stop."""
 
 
-def test_the_demo_runs_teleop_record_queue_and_assist_through_adaptor_serve(tmp_path, monkeypatch):
-    path = _service_file(tmp_path)
-    _, robot = load_service_config(path)
-    work = tmp_path / "demo"
+def _audit_imports(tmp_path: Path, monkeypatch) -> Path:  # noqa: ANN001 - pytest's fixture
+    """Install :data:`_IMPORT_AUDIT` for the ``adaptor serve`` processes started from now on;
+    returns the file the service writes its findings to when it exits."""
     hook = tmp_path / "hook"
     hook.mkdir()
     (hook / "sitecustomize.py").write_text(_IMPORT_AUDIT)
     audit = tmp_path / "imports.json"
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(hook), os.environ.get("PYTHONPATH")])))
     monkeypatch.setenv("ADAPTOR_TEST_IMPORT_AUDIT", str(audit))
+    return audit
+
+
+def test_the_demo_runs_teleop_record_queue_and_assist_through_adaptor_serve(tmp_path, monkeypatch):
+    path = _service_file(tmp_path)
+    _, robot = load_service_config(path)
+    work = tmp_path / "demo"
+    audit = _audit_imports(tmp_path, monkeypatch)
     r = run_service_demo(path, robot, side_m=0.06, square_s=4.0, work_dir=work)
     text = format_service_report(r)
     assert r.ok, text + "\n" + r.log_tail
@@ -147,6 +154,7 @@ def test_a_demonstration_cut_short_by_a_stop_is_cancelled_and_done_again(tmp_pat
 
     monkeypatch.setattr(service_demo, "_teleop_and_record", first_one_stopped)
     work = tmp_path / "demo"
+    audit = _audit_imports(tmp_path, monkeypatch)
     r = run_service_demo(path, robot, side_m=0.06, square_s=4.0, work_dir=work)
     text = format_service_report(r)
     assert calls == [False, True] and r.recordings == 2, text
@@ -155,3 +163,5 @@ def test_a_demonstration_cut_short_by_a_stop_is_cancelled_and_done_again(tmp_pat
     with IntentStore(work / "data" / "intents.sqlite") as store:
         assert [i.id for i in store.list()] == [int(r.intent["id"])]  # the cut one was cancelled, not stored
     assert "(twice: a stop cut the first short)" in text
+    late = json.loads(audit.read_text())  # the e-stop, the reset and the cancelled recording import nothing either
+    assert late["loop_started"] and late["imports"] == [], late
