@@ -1,6 +1,6 @@
 """Teleop latency through the service: a zenoh pose publish to the first CAN frame out.
 
-    python bench/latency.py [--seconds 15] [--rate-hz 72] [--devices virtual|external]
+    python bench/latency.py [--seconds 15] [--rate-hz 72.1] [--devices virtual|external]
                             [--realtime off|loop|process] [--cpu-load N] [--in-service-probe]
 
 ``adaptor serve``'s ``RobotService`` runs the PIPER on its virtual CAN devices (the real driver,
@@ -9,7 +9,7 @@ product's safety defaults and its loop thread's scheduling (``loop.realtime``: S
 the OS grants it, its feedback threads 49; ``--realtime off``: the normal scheduler;
 ``process``: the other threads SCHED_RR 40 as well), optionally under other programs' CPU load (``--cpu-load N`` busy
 processes). The operator is its own process, as a headset PC is: a zenoh peer on
-127.0.0.1 streaming PoseStamped (CDR) for the left arm at 72 Hz (a Quest's display rate;
+127.0.0.1 streaming PoseStamped (CDR) for the left arm at 72.1 Hz (a Quest's display rate, see below;
 ``--rate-hz``) with the deadman held. Per pose:
 
 * ``pose -> bus``: operator ``put`` -> the first joint-target frame (0x155) the driver hands to
@@ -20,15 +20,25 @@ processes). The operator is its own process, as a headset PC is: a zenoh peer on
   in the service's process, i.e. what a callback-fed service would start from before its
   tick. Both clocks are ``perf_counter`` (CLOCK_MONOTONIC, shared by every process).
 
-Why 72 Hz and not 60: both processes sleep on the same CLOCK_MONOTONIC, so the operator's
-phase against the loop's 5 ms ticks never drifts. At 60 Hz (16.67 ms = 3 1/3 periods) poses land
-at only three phases of the tick, fixed at random when the run starts, and the p99 then measures
-that draw (4.9-5.7 ms across six runs of one quiet hour). At 72 Hz (13.89 ms = 2 7/9 periods)
-they land at nine phases 0.56 ms apart, which cover the whole period as a free-running headset's
-poses do.
+Why 72.1 Hz: both processes sleep on the same CLOCK_MONOTONIC, so the operator's phase against
+the loop's 5 ms ticks only moves as far as the two rates make it. A headset's poses are not tied
+to the robot PC's clock (their own clock, the compositor, the radio), so each pose waits a
+uniformly spread share of a period for its tick. At exactly 72 Hz (13.89 ms = 2 7/9 periods)
+poses land at only nine phases 0.56 ms apart, placed at random when the run starts, and the p99
+sits on the last of them: the wait's p99 is then anything from 0.89 to 0.97 of a period by that
+draw alone, where evenly spread poses give 0.99. 72.1 Hz, a Quest's rate 0.14 % off ours, steps
+the phase by 0.774 of a period per pose and covers the period evenly within half a second
+(the wait's p99 within 0.985-0.99 of a period for any start; 60 Hz, three phases, was worse).
+
+The floor: before the service runs, the same operator stream is drained by a loop that does
+nothing else (``_floor``: one thread at the loop's scheduling and rate, draining a zenoh
+RingChannel subscriber, as the service's inbox does). Its put -> drained figure is what any
+fixed-rate loop fed by zenoh gets on this host before it computes anything; the service's
+``put -> drained`` row is the same figure with the service running.
 
 Writes bench/results/latency.json: pose_to_bus_ms_p50, pose_to_bus_ms_p99, control_period_ms,
-zenoh_hop_ms_p50, zenoh_hop_ms_p99, poses, matched, target_ms (= one period + 0.5 ms),
+zenoh_hop_ms_p50, zenoh_hop_ms_p99, floor_put_to_drain_ms_p50, floor_put_to_drain_ms_p99,
+poses, matched, target_ms (= one period + 0.5 ms),
 operator_rate_hz, loop_scheduling (what the loop's thread got), process_priority,
 cpu_load_processes, and the
 split of each pose's latency at the drain: put_to_drain_ms_* (transport + the wait for the tick)
@@ -50,6 +60,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -60,8 +71,10 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from controller.config import VirtualDevicesConfig, load_service_config  # noqa: E402
+from controller import realtime  # noqa: E402
+from controller.config import RealtimeConfig, VirtualDevicesConfig, load_service_config  # noqa: E402
 from controller.ik import DifferentialIK, IKOutput  # noqa: E402
+from controller.loop import LATE_SLEEP_FRACTION, MonotonicClock  # noqa: E402
 from controller.ros_msgs import JoyInput, encode_joy, encode_pose_stamped  # noqa: E402
 from controller.service import RobotService  # noqa: E402
 from drivers import Pose  # noqa: E402
@@ -121,6 +134,68 @@ def _operator(op_port: int, seconds: float, prefix: str, rate_hz: float) -> None
     print(json.dumps(puts), flush=True)
 
 
+def _start_operator(op_port: int, seconds: float, prefix: str, rate_hz: float) -> subprocess.Popen:
+    """The operator process (:func:`_operator`), started and ready; write ``go`` to start it."""
+    operator = subprocess.Popen([sys.executable, __file__, "--operator", str(op_port), "--seconds", str(seconds),
+                                 "--prefix", prefix, "--rate-hz", str(rate_hz)], cwd=ROOT, stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert operator.stdin is not None and operator.stdout is not None
+    if "ready" not in operator.stdout.readline():
+        operator.kill()
+        raise SystemExit("bench/latency.py: the operator process did not start")
+    return operator
+
+
+def _operator_puts(operator: subprocess.Popen, seconds: float) -> list[float]:
+    """The put times the operator prints when its stream ends."""
+    out, _ = operator.communicate(timeout=seconds + 30)
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _floor(seconds: float, rate_hz: float, period_s: float, rt: RealtimeConfig, inbox_size: int) -> dict[str, float]:
+    """The floor of ``put -> drained``: the operator's stream drained by a loop that does nothing
+    else. One thread with the service loop's scheduling (``loop.realtime``, its clock and its
+    late sleep) wakes every period and empties a zenoh RingChannel subscriber of the pose key,
+    as the service's polled inbox does, stamping each pose when it leaves the queue. No service
+    runs meanwhile. What this figure adds to the wait for the tick (uniform in [0, period)) is
+    zenoh's transport and this host's scheduling: no design with a fixed-rate tick does better
+    on the same host."""
+    op_port = _port()
+    prefix = "adaptor/latency-floor"
+    operator = _start_operator(op_port, seconds, prefix, rate_hz)
+    session = zenoh.open(peer_config(connect=[f"tcp/127.0.0.1:{op_port}"]))
+    sub = session.declare_subscriber(f"{prefix}/teleop/left/pose", zenoh.handlers.RingChannel(inbox_size))
+    drains: list[float] = []
+    stop = threading.Event()
+
+    def loop() -> None:
+        report = realtime.apply(rt)
+        clock = MonotonicClock(late_sleep_s=LATE_SLEEP_FRACTION * period_s if report.policy == "fifo" else 0.0)
+        deadline = clock.now()
+        while not stop.is_set():
+            deadline += period_s
+            clock.sleep_until(deadline)
+            while sub.try_recv() is not None:
+                drains.append(time.perf_counter())
+
+    thread = threading.Thread(target=loop, name="latency-floor", daemon=True)
+    thread.start()
+    time.sleep(1.0)  # as the service run: the subscription is known to the operator's session
+    assert operator.stdin is not None
+    operator.stdin.write("go\n")
+    operator.stdin.flush()
+    puts = _operator_puts(operator, seconds)
+    stop.set()
+    thread.join()
+    sub.undeclare()
+    session.close()
+    if len(drains) != len(puts):  # at 72 Hz into a queue drained every 5 ms none is lost
+        raise SystemExit(f"bench/latency.py: the floor loop drained {len(drains)} of {len(puts)} poses")
+    wait_ms = (np.array(drains) - np.array(puts)) * 1e3
+    return {"floor_put_to_drain_ms_p50": float(np.percentile(wait_ms, 50)),
+            "floor_put_to_drain_ms_p99": float(np.percentile(wait_ms, 99))}  # fmt: skip
+
+
 def _cache_probe(robot, period_s: float, samples: int = 400) -> dict[str, float]:  # noqa: ANN001 - a LoadedRobot
     """How much colder a tick's code runs on this host than the same code run back to back.
 
@@ -177,7 +252,7 @@ def _repeat_ik(node: RobotService) -> tuple[list[float], list[float]]:
     return first, again
 
 
-def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.0,
+def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", rate_hz: float = 72.1,
         realtime: str | None = None, cpu_load: int = 0, in_service_probe: bool = False) -> dict[str, float]:
     service, robot = load_service_config(ROOT / "config" / "service.yaml")
     if stagger is not None:
@@ -187,6 +262,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
                                                       "process_priority": 40 if realtime == "process" else None})
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"realtime": rt})})
     host = _cache_probe(robot, robot.config.dt_s)  # before anything else runs in this process
+    floor = _floor(seconds, rate_hz, robot.config.dt_s, service.loop.realtime, service.teleop.inbox_size)
     tmp = Path(tempfile.mkdtemp(prefix="adaptor-latency-"))
     port, op_port = _port(), _port()
     service = service.model_copy(update={
@@ -202,13 +278,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
             update={"base_port": base, "link_dir": str(tmp)})})  # fmt: skip
         sim = _start_sim(robot.config.robot, service.virtual)
     prefix = f"adaptor/{service.name or robot.config.robot}"
-    operator = subprocess.Popen([sys.executable, __file__, "--operator", str(op_port), "--seconds", str(seconds),
-                                 "--prefix", prefix, "--rate-hz", str(rate_hz)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                text=True)  # fmt: skip
-    assert operator.stdin is not None and operator.stdout is not None
-    if "ready" not in operator.stdout.readline():
-        operator.kill()
-        raise SystemExit("bench/latency.py: the operator process did not start")
+    operator = _start_operator(op_port, seconds, prefix, rate_hz)
     # The competitor figure: zenoh's own hop to a callback subscriber in this (loaded) process.
     observer = zenoh.open(peer_config(connect=[f"tcp/127.0.0.1:{op_port}"]))
     hops: list[float] = []
@@ -246,8 +316,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     time.sleep(1.0)
     operator.stdin.write("go\n")
     operator.stdin.flush()
-    out, _ = operator.communicate(timeout=seconds + 30)
-    puts = json.loads(out.strip().splitlines()[-1])
+    puts = _operator_puts(operator, seconds)
     st = node.loop.statistics()
     events = [e.kind.value for e in node.loop.monitor.events]
     granted = node.realtime
@@ -294,7 +363,7 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
         "loop_period_p99_ms": st.period_p99_s * 1e3, "loop_compute_p99_ms": st.compute_p99_s * 1e3,
         "missed_deadlines": st.missed_deadlines, "safety_events": len(events), "loop_scheduling": loop_sched,
         "process_priority": granted.process_priority, "cpu_load_processes": cpu_load,
-        "safety_event_kinds": ",".join(sorted(set(events))), **host,
+        "safety_event_kinds": ",".join(sorted(set(events))), **floor, **host,
         **({} if probe is None else {
             "service_ik_first_us_p50": float(np.median(probe[0]) * 1e6),
             "service_ik_again_us_p50": float(np.median(probe[1]) * 1e6)}),
@@ -304,7 +373,8 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=15.0)
-    parser.add_argument("--rate-hz", type=float, default=72.0, help="the operator's pose rate")
+    parser.add_argument("--rate-hz", type=float, default=72.1,
+                        help="the operator's pose rate (72.1: a Quest's 72 Hz, its phase spread over the period)")
     parser.add_argument("--stagger", choices=("on", "off"), help="override service.yaml's loop.stagger_input")
     parser.add_argument("--devices", choices=("virtual", "external"), default="virtual",
                         help="virtual: devices in the service process; external: an adaptor sim process")
@@ -338,6 +408,8 @@ def main() -> None:
           f"({platform.machine()}, Python {platform.python_version()})")  # fmt: skip
     print(f"{'stage':44s}{'median ms':>10s}{'p99 ms':>10s}")
     print(f"{'zenoh hop (put -> a callback in this process)':44s}{r['zenoh_hop_ms_p50']:10.3f}{r['zenoh_hop_ms_p99']:10.3f}")
+    print(f"{'floor: put -> drained by a loop doing nothing':44s}{r['floor_put_to_drain_ms_p50']:10.3f}"
+          f"{r['floor_put_to_drain_ms_p99']:10.3f}")
     print(f"{'pose put -> first CAN joint frame (0x155)':44s}{r['pose_to_bus_ms_p50']:10.3f}{r['pose_to_bus_ms_p99']:10.3f}")
     print(f"{'  of which put -> drained by a tick':44s}{r['put_to_drain_ms_p50']:10.3f}{r['put_to_drain_ms_p99']:10.3f}")
     print(f"{'  of which drained -> frame (tick compute)':44s}{r['drain_to_bus_ms_p50']:10.3f}{r['drain_to_bus_ms_p99']:10.3f}")
