@@ -47,7 +47,7 @@ tick's code: ik_back_to_back_us_* and ik_one_period_apart_us_* (one IK step time
 last, and after a busy wait of one period; see ``_cache_probe``). ``--in-service-probe`` also
 times the loop's own IK steps against the same step repeated at once (service_ik_first_us_p50,
 service_ik_again_us_p50); it adds that repeat to every tick, so such a run's latency is not
-the product's.
+the product's, and it writes bench/results/latency_probe.json instead.
 """
 
 from __future__ import annotations
@@ -423,7 +423,8 @@ def main() -> None:
           f"{r['matched']}/{r['poses']} poses matched; loop period p99 {r['loop_period_p99_ms']:.2f} ms, "
           f"compute p99 {r['loop_compute_p99_ms']:.2f} ms, missed deadlines {r['missed_deadlines']}, "
           f"safety events {r['safety_events']} ({r['safety_event_kinds'] or 'none'})")  # fmt: skip
-    out = ROOT / "bench" / "results" / "latency.json"
+    # A probed run's latency is not the product's: it must not stand in latency.json.
+    out = ROOT / "bench" / "results" / ("latency_probe.json" if args.in_service_probe else "latency.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(r, indent=1) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")
