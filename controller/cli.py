@@ -127,18 +127,29 @@ def _assisted_demo(episodes: int) -> int:
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.devices import start_virtual_robot
 
+    from .realtime import feedback_priority, feedback_threads
+
     service, robot = _load(args.config, args.robot)
     cfg = robot.config
     drivers = {name: arm.driver for name, arm in cfg.arms.items()}
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    virtual = start_virtual_robot(robot, cross_process=True, base_port=args.base_port or service.virtual.base_port,
-                                  link_dir=args.link_dir or service.virtual.link_dir)
+    # The virtual arms stand for arms that compute on their own processors: their threads (the
+    # physics, each device's and each connection's) run one below the loop's real-time priority,
+    # as they do in the service's process with devices: virtual. At normal priority another
+    # program's load (the demo's operator, a test run) starved them for 50 ms and the service's
+    # stale_feedback watchdog stopped the arms (2 of 6 cold-cache `make demo` runs).
+    with feedback_threads(service.loop.realtime) as priority:
+        virtual = start_virtual_robot(robot, cross_process=True, base_port=args.base_port or service.virtual.base_port,
+                                      link_dir=args.link_dir or service.virtual.link_dir)
     try:
         for name, endpoint in virtual.endpoints.items():
             where = ", ".join(f"{k}={v}" for k, v in endpoint.items() if v is not None)
             print(f"adaptor sim: {cfg.robot} arm {name} ({drivers[name]}): {where}", flush=True)
+        print(f"adaptor sim: device and physics threads {f'SCHED_FIFO {priority}' if priority else 'at normal priority'}"
+              + ("" if priority or service.loop.realtime.priority is None else
+                 f" (SCHED_FIFO {feedback_priority(service.loop.realtime.priority)} refused)"), flush=True)
         print("adaptor sim: ready; run `adaptor` with devices: external (Ctrl-C stops)", flush=True)
         _wait(stop, args.seconds)
     finally:

@@ -115,6 +115,68 @@ def test_threads_started_for_the_feedback_run_just_below_the_loop(fifo_granted):
         assert granted == 0 and sched() == before
 
 
+
+def _sim_command(base_port: int, seconds: float) -> list[str]:
+    return ["-m", "controller.cli", "sim", "--robot", "piper", "--base-port", str(base_port), "--seconds", str(seconds)]
+
+
+def test_adaptor_sim_runs_the_virtual_arms_just_below_the_loop(fifo_granted):
+    """``adaptor sim`` (the demo's and ``devices: external``'s arms) starts its physics, its
+    devices and their connection threads at the feedback priority (SCHED_FIFO 49), as the
+    service does for ``devices: virtual``: the virtual arms stand for arms with processors of
+    their own, which the PC's load never starves. At normal priority, cold-cache ``make demo``
+    runs stopped on stale feedback while the service's receive threads sat waiting in ``recv``."""
+    import can
+
+    from sim.devices import free_base_port
+
+    base = free_base_port(2)
+    proc = subprocess.Popen([sys.executable, *_sim_command(base, 60)], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        while line := proc.stdout.readline():
+            lines.append(line)
+            if "ready" in line:
+                break
+        assert lines and "ready" in lines[-1], "".join(lines)
+        before = _policies(proc.pid)
+        bus = can.Bus(interface="canlink", channel=f"127.0.0.1:{base}")  # the driver's connection
+        try:
+            deadline = time.monotonic() + 10.0
+            while len(after := _policies(proc.pid)) == len(before) and time.monotonic() < deadline:
+                time.sleep(0.02)
+        finally:
+            bus.shutdown()
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, "".join(lines) + out
+    new = {tid: p for tid, p in after.items() if tid not in before}
+    assert len(new) == 1, (before, after)  # the hub's thread for this connection
+    if fifo_granted:
+        assert "device and physics threads SCHED_FIFO 49" in "".join(lines)
+        # the physics, and per arm the device's and the hub's threads: every one at 49; the
+        # main thread (it only waits) and those started at import stay normal
+        assert sorted(before.values()).count((os.SCHED_FIFO, 49)) >= 5, before
+        assert set(before.values()) == {(os.SCHED_FIFO, 49), (os.SCHED_OTHER, 0)}, before
+        assert list(new.values()) == [(os.SCHED_FIFO, 49)]
+    else:
+        assert set(after.values()) == {(os.SCHED_OTHER, 0)}, after
+
+
+def test_adaptor_sim_refused_real_time_runs_normally_and_says_so():
+    """Where the OS refuses SCHED_FIFO, ``adaptor sim`` serves its arms at normal priority and
+    says what was refused."""
+    from sim.devices import free_base_port
+
+    out = _unprivileged(*_sim_command(free_base_port(2), 1))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "device and physics threads at normal priority (SCHED_FIFO 49 refused)" in out.stdout, out.stdout
+    assert "adaptor sim: ready" in out.stdout and "adaptor sim: stopped" in out.stdout, out.stdout
+
+
 def test_required_and_refused_is_a_start_error_before_any_arm_is_touched(tmp_path):
     """``adaptor serve`` on hardware that is not there: the real-time refusal is what it reports,
     naming the file and key, so it came before the first bus was opened."""
