@@ -335,7 +335,13 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
                        side_m=side_m, plane="xz", duration_s=square_s, hold_s=0.3)  # fmt: skip
     start_s = time.monotonic() + 0.5
     hand = SimulatedOperator(path, OperatorProficiency.expert(), seed=seed, start_s=start_s)
-    reply = op.ask({"cmd": "record", "action": "start", "instruction": f"trace a {side_m * 100:.0f} cm square"})
+    start = {"cmd": "record", "action": "start", "instruction": f"trace a {side_m * 100:.0f} cm square"}
+    reply = op.ask(start)
+    if not reply.get("ok") and reply.get("mode") in _STOPPED:
+        # A stop latched after the last reset (on this shared host, a stall of the devices or
+        # the loop a moment before): reset it, as an operator would, and start again.
+        _clear_protective_stop(op, report)
+        reply = op.ask(start)
     if not reply.get("ok"):
         raise RuntimeError(f"record start refused: {reply}")
     quat = np.array([1.0, 0.0, 0.0, 0.0])

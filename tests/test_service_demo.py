@@ -165,3 +165,25 @@ def test_a_demonstration_cut_short_by_a_stop_is_cancelled_and_done_again(tmp_pat
     assert "(twice: a stop cut the first short)" in text
     late = json.loads(audit.read_text())  # the e-stop, the reset and the cancelled recording import nothing either
     assert late["loop_started"] and late["imports"] == [], late
+
+
+def test_a_stop_just_before_the_recording_is_reset_and_the_demo_goes_on(tmp_path, monkeypatch):
+    """A stop that latches between the demo's reset and its ``record start`` (a cold-cache
+    ``make demo`` once stalled into a protective stop 1 s after start-up, and the demo died on
+    the refused start): the operator resets it and starts the recording again."""
+    path = _service_file(tmp_path)
+    _, robot = load_service_config(path)
+    replies = []
+    record = service_demo._teleop_and_record
+
+    def stopped_first(op, report, *args, **kwargs):  # noqa: ANN001, ANN202
+        if not replies:
+            replies.append(op.ask({"cmd": "estop", "reason": "test: a stop right before the recording"}))
+        return record(op, report, *args, **kwargs)
+
+    monkeypatch.setattr(service_demo, "_teleop_and_record", stopped_first)
+    r = run_service_demo(path, robot, side_m=0.06, square_s=4.0, work_dir=tmp_path / "demo")
+    text = format_service_report(r)
+    assert replies and replies[0].get("ok"), replies
+    assert any("estop" in reset.lower() for reset in r.resets), text
+    assert r.ok and r.task_state == "succeeded", text + "\n" + r.log_tail
