@@ -22,6 +22,7 @@ Each arm gets a :class:`ChunkSource` view for ``ControlLoop.set_source``.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -102,6 +103,12 @@ class ChunkExecutor:
         self._planning = False
         self._next_plan_s = -np.inf
         self._thread: threading.Thread | None = None
+        # The planner thread is started from the loop's tick, and a Linux thread inherits the
+        # scheduling of the thread that starts it: without this the policy's inference would run
+        # at the loop's SCHED_FIFO priority, taking a core from everything but the loop for each
+        # chunk (~25 ms of every 50 on a 2-core PC). It runs as the thread that built the
+        # executor does (the task worker: the normal scheduler, or process_priority).
+        self._plan_scheduling = (os.sched_getscheduler(0), os.sched_getparam(0))
         self.chunks_planned = 0
         self.plan_errors = 0
         self.last_error: str | None = None
@@ -127,6 +134,9 @@ class ChunkExecutor:
         self._thread.start()
 
     def _plan(self, obs: Observation) -> None:
+        policy, param = self._plan_scheduling
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)  # lower than the loop's: always allowed
         try:
             actions = np.asarray(self.policy(obs), dtype=np.float64)
             if actions.ndim != 2 or actions.shape[0] < self.execute_steps:

@@ -232,3 +232,40 @@ def test_an_arm_handed_back_holds_where_the_source_left_it(robots, service):
         assert loop.states["left"].gripper_position_m == pytest.approx(grip_there, abs=0.003)
     finally:
         runtime.close()
+
+
+def test_the_planner_never_runs_at_the_loops_real_time_priority(fifo_granted):
+    """The loop's tick starts the planner thread, and Linux threads inherit the scheduling of
+    the thread that starts them: the policy would have run at the loop's SCHED_FIFO 50, taking a
+    core from everything but the loop for each chunk. It runs as the thread that built the
+    executor (here the test's, at the normal scheduler)."""
+    import os
+    import threading
+
+    from drivers import JointState
+
+    seen: list[tuple[int, int]] = []
+
+    def policy(obs: Observation) -> np.ndarray:
+        seen.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return np.zeros((H, 2))
+
+    built_as = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    executor = ChunkExecutor(policy, layout_for(["a", "b"], 1, gripper=False), DT, execute_steps=4)
+    caller: list[tuple[int, int]] = []
+
+    def tick() -> None:  # a real-time loop's tick asking each arm's source
+        if fifo_granted:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        caller.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        state = JointState(1.0, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, True)
+        for arm, source in executor.sources().items():
+            source.command(1.0, state)
+
+    t = threading.Thread(target=tick)
+    t.start()
+    t.join(5.0)
+    executor.wait_idle(5.0)
+    assert caller == [(os.SCHED_FIFO, 50) if fifo_granted else built_as]
+    assert seen == [built_as] and built_as[0] != os.SCHED_FIFO
+    assert executor.chunks_planned == 1
