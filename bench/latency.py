@@ -262,6 +262,10 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
                                                       "process_priority": 40 if realtime == "process" else None})
         service = service.model_copy(update={"loop": service.loop.model_copy(update={"realtime": rt})})
     host = _cache_probe(robot, robot.config.dt_s)  # before anything else runs in this process
+    # Other programs' CPU load (a browser, a rosbag): busy processes at normal priority, for the
+    # floor and the service alike, which end by themselves after the run in any case.
+    hogs = [subprocess.Popen([sys.executable, "-c", f"import time\ne = time.monotonic() + {2 * seconds + 90}\n"
+                              "while time.monotonic() < e: pass"]) for _ in range(cpu_load)]  # fmt: skip
     floor = _floor(seconds, rate_hz, robot.config.dt_s, service.loop.realtime, service.teleop.inbox_size)
     tmp = Path(tempfile.mkdtemp(prefix="adaptor-latency-"))
     port, op_port = _port(), _port()
@@ -283,10 +287,6 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     observer = zenoh.open(peer_config(connect=[f"tcp/127.0.0.1:{op_port}"]))
     hops: list[float] = []
     watch = observer.declare_subscriber(f"{prefix}/teleop/left/pose", lambda _s: hops.append(time.perf_counter()))
-    # Other programs' CPU load (a browser, a rosbag): busy processes at normal priority, which
-    # end by themselves after the run in any case.
-    hogs = [subprocess.Popen([sys.executable, "-c", f"import time\ne = time.monotonic() + {seconds + 60}\n"
-                              "while time.monotonic() < e: pass"]) for _ in range(cpu_load)]  # fmt: skip
     node = RobotService(service, robot, devices=devices)
     # "Out" is the moment the driver hands the frame to its bus (python-can ``send``): a listener
     # thread on the channel would add its own wait for the interpreter to the figure.
