@@ -137,9 +137,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     # The virtual arms stand for arms that compute on their own processors: their threads (the
     # physics, each device's and each connection's) run one below the loop's real-time priority,
-    # as they do in the service's process with devices: virtual. At normal priority another
-    # program's load (the demo's operator, a test run) starved them for 50 ms and the service's
-    # stale_feedback watchdog stopped the arms (2 of 6 cold-cache `make demo` runs).
+    # as they do in the service's process with devices: virtual. At normal priority their
+    # feedback fell 50 ms behind in cold-cache `make demo` runs while the service's loop ticked
+    # on time and its receive threads waited in recv, and the stale_feedback watchdog stopped
+    # the arms.
     with feedback_threads(service.loop.realtime) as priority:
         virtual = start_virtual_robot(robot, cross_process=True, base_port=args.base_port or service.virtual.base_port,
                                       link_dir=args.link_dir or service.virtual.link_dir)

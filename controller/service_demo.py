@@ -333,8 +333,6 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
     ``keep_if_stopped``."""
     path = square_path(_HAND_START_M + np.array([side_m / 2, 0.0, side_m / 2]), np.array([1.0, 0.0, 0.0, 0.0]),
                        side_m=side_m, plane="xz", duration_s=square_s, hold_s=0.3)  # fmt: skip
-    start_s = time.monotonic() + 0.5
-    hand = SimulatedOperator(path, OperatorProficiency.expert(), seed=seed, start_s=start_s)
     start = {"cmd": "record", "action": "start", "instruction": f"trace a {side_m * 100:.0f} cm square"}
     reply = op.ask(start)
     if not reply.get("ok") and reply.get("mode") in _STOPPED:
@@ -344,6 +342,8 @@ def _teleop_and_record(op: _Operator, report: ServiceDemoReport, side_m: float, 
         reply = op.ask(start)
     if not reply.get("ok"):
         raise RuntimeError(f"record start refused: {reply}")
+    start_s = time.monotonic() + 0.5  # the hand's clock starts with the recording, after any reset
+    hand = SimulatedOperator(path, OperatorProficiency.expert(), seed=seed, start_s=start_s)
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     while time.monotonic() < start_s:  # deadman pressed at the square's first corner: the clutch captures the offset
         op.send(Pose(_HAND_START_M, quat, time.time()), 1.0, True)

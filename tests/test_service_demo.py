@@ -187,3 +187,5 @@ def test_a_stop_just_before_the_recording_is_reset_and_the_demo_goes_on(tmp_path
     assert replies and replies[0].get("ok"), replies
     assert any("estop" in reset.lower() for reset in r.resets), text
     assert r.ok and r.task_state == "succeeded", text + "\n" + r.log_tail
+    # the demonstration after the reset is a whole one: the hand starts with the recording
+    assert r.recordings == 1 and r.square_deviation_p95_m < 0.012 and r.square_extent_m > 0.8 * 0.06, text
