@@ -106,11 +106,13 @@ def test_an_unreachable_target_ends_at_the_edge_of_reach_within_the_limits(make_
     counts = rig.runtime.channels["left"].ik_status_counts
     assert sum(n for s, n in counts.items() if s.value in ("unreachable", "limited", "near_singular")) > 0
     # It comes to rest at the edge (how long the last creep along the edge of reach takes
-    # varies from run to run) and then stays there instead of oscillating. Rest is judged over
-    # 0.3 s: on its way the arm rises and then falls along the edge, and at the top of that
-    # swing it is still for a few ticks (a loaded host that slows the loop delays the swing
-    # past the target's stop; CI once took that turning point for the rest).
-    assert rig.wait_until(lambda: rig.physics_speed("left", window_s=0.3) < 0.01, 4.0)
+    # varies from run to run) and then stays there instead of oscillating. Rest is no joint
+    # moving more than 0.01 rad in 0.8 s: on its way the arm rises and then falls along the
+    # edge, and at the top of that swing it is still for a few ticks (a loaded host that slows
+    # the loop delays the swing past the target's stop; CI once took that turning point for the
+    # rest). A fresh-clone run took a 0.3 s pause for it too, at joint 2 = 2.727 rad, which
+    # a quiet run passes at 0.1 rad/s on its way to rest at 2.741 by 2.9 s.
+    assert rig.wait_until(lambda: rig.physics_speed("left", window_s=0.8) < 0.01 / 0.8, 6.0)
     rest_q = rig.physics_q("left")
     rig.wait(0.5)
     assert np.abs(rig.physics_q("left") - rest_q).max() < 0.01
