@@ -259,7 +259,7 @@ def test_the_planner_never_runs_at_the_loops_real_time_priority(fifo_granted):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
         caller.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
         state = JointState(1.0, np.zeros(1), np.zeros(1), np.zeros(1), 0.0, True)
-        for arm, source in executor.sources().items():
+        for source in executor.sources().values():
             source.command(1.0, state)
 
     t = threading.Thread(target=tick)
