@@ -266,7 +266,12 @@ def run(seconds: float, stagger: bool | None = None, devices: str = "virtual", r
     # floor and the service alike, which end by themselves after the run in any case.
     hogs = [subprocess.Popen([sys.executable, "-c", f"import time\ne = time.monotonic() + {2 * seconds + 90}\n"
                               "while time.monotonic() < e: pass"]) for _ in range(cpu_load)]  # fmt: skip
-    floor = _floor(seconds, rate_hz, robot.config.dt_s, service.loop.realtime, service.teleop.inbox_size)
+    try:
+        floor = _floor(seconds, rate_hz, robot.config.dt_s, service.loop.realtime, service.teleop.inbox_size)
+    except BaseException:
+        for hog in hogs:
+            hog.kill()
+        raise
     tmp = Path(tempfile.mkdtemp(prefix="adaptor-latency-"))
     port, op_port = _port(), _port()
     service = service.model_copy(update={

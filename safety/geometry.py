@@ -396,9 +396,7 @@ class CapsuleModel:
         """(K, A, n_max) array of configurations, for :meth:`clearances_many`."""
         out = np.zeros((len(q_sets), len(self.arm_names), self.chains.n_max))
         for k, q_by_arm in enumerate(q_sets):
-            for a, name in enumerate(self.arm_names):
-                q = self._check_q(name, q_by_arm[name])
-                out[k, a, : q.shape[0]] = q
+            self.pack(q_by_arm, out[k])
         return out
 
     def pack(self, q_by_arm: dict[str, np.ndarray], out: np.ndarray) -> None:

@@ -52,7 +52,7 @@ class SingularityScale:
         self.cartesian_only = cartesian_only
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
-        # measure() copies each configuration into its own scratch: read-only arrays are fine.
+        # speed_scale copies each configuration into its own scratch: read-only arrays are fine.
         return _out({arm: self.monitor.speed_scale(arm, q_now[arm], q) for arm, q in q_next.items()},
                     SafetyEventKind.SINGULARITY)  # fmt: skip
 
@@ -64,8 +64,8 @@ class ProximityScale:
         self.monitor = monitor
 
     def scales(self, q_now: Mapping[str, np.ndarray], q_next: Mapping[str, np.ndarray]) -> Scales:
-        # Arms that hold (no request) stay where they are. (CapsuleModel.stack copies every
-        # configuration into one float64 array: read-only arrays are fine.)
+        # Arms that hold (no request) stay where they are. (CapsuleModel.pack, and stack on the
+        # coal backend, copy every configuration into float64 arrays: read-only arrays are fine.)
         nxt = {arm: q_next.get(arm, q) for arm, q in q_now.items()}
         decisions = self.monitor.speed_scale(q_now, nxt)
         return _out({arm: d for arm, d in decisions.items() if arm in q_next}, SafetyEventKind.PROXIMITY)
