@@ -306,6 +306,11 @@ def _clear_protective_stop(op: _Operator, report: ServiceDemoReport) -> None:
         op.ask({"cmd": "reset"})
         if status["mode"] == "estop":
             op.ask({"cmd": "enable"}, timeout_s=15.0)
+        # Until a status published after the reset arrives (every 0.5 s), the newest one still
+        # shows the stop, and the demonstration that follows would take it for a new one.
+        end = time.monotonic() + 2.0
+        while _stopped(op) and time.monotonic() < end:
+            time.sleep(0.02)
         _trace(op, report)
 
 
