@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 from pathlib import Path
 
 import h5py
@@ -179,6 +180,11 @@ def test_a_stop_just_before_the_recording_is_reset_and_the_demo_goes_on(tmp_path
     def stopped_first(op, report, *args, **kwargs):  # noqa: ANN001, ANN202
         if not replies:
             replies.append(op.ask({"cmd": "estop", "reason": "test: a stop right before the recording"}))
+            # The loop latches the stop at its next tick: a record start before that would be
+            # accepted, and the stop would then cut the recording (the other test's case).
+            end = time.monotonic() + 5.0
+            while op.ask({"cmd": "status"})["status"]["mode"] != "estop" and time.monotonic() < end:
+                time.sleep(0.01)
         return record(op, report, *args, **kwargs)
 
     monkeypatch.setattr(service_demo, "_teleop_and_record", stopped_first)
